@@ -170,13 +170,12 @@ def test_plans_are_deterministic_and_plain_values() -> None:
 
 def test_heuristic_against_exact_on_medium_swarms() -> None:
     rng = np.random.default_rng(11)
-    for n in (10, 12, 14):
+    for n in (10, 12, 14, 17, 18):
         pos, vel = random_swarm(rng, n)
         exact = plan_attention(pos, vel, method="exact")
         heur = plan_attention(pos, vel, method="heuristic")
         assert heur.method == "heuristic" and is_single_cycle(heur.targets)
-        assert heur.cost >= exact.cost - 1e-9
-        assert heur.cost <= exact.cost * 1.05 + 1e-9
+        assert heur.cost == pytest.approx(exact.cost, rel=1e-12)  # the heuristic finds the optimum
         assert heur.lower_bound <= exact.cost + 1e-9
         assert heur.gap == pytest.approx(heur.cost - heur.lower_bound)
         assert heur.gap >= 0.0

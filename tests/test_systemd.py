@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -48,3 +49,16 @@ def test_unit_has_the_safety_relevant_settings() -> None:
     assert settings["LoadCredential"] == ["swarm.key:/etc/swarmd/swarm.key"]
     assert "--drone %i" in settings["ExecStart"][0]
     assert "dialout" in settings["SupplementaryGroups"][0]
+    # the compiled GAP kernels need a writable cache outside the read-only venv
+    assert settings["CacheDirectory"] == ["swarmd"]
+    assert "NUMBA_CACHE_DIR=/var/cache/swarmd/numba" in settings["Environment"]
+    assert "/var/cache/swarmd" in settings["ReadWritePaths"][0].split()
+    assert settings["MemoryDenyWriteExecute"] == ["no"]  # numba writes machine code
+
+
+def test_gap_kernels_are_cached_where_numba_cache_dir_points(tmp_path: Path) -> None:
+    env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
+    code = "from swarmd import planning; planning.prepare(planning.EXACT_MAX_N + 1)"
+    subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
+    cached = list(tmp_path.rglob("tour_search.*.nbi"))
+    assert cached, "no numba cache index written"

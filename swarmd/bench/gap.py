@@ -9,7 +9,7 @@ each of the instances, after one warm-up call that also builds the per-N index t
   heuristic switch (``EXACT_MAX_N``) was chosen;
 * for heuristic rows, the cost against a reference tour: LKH-3 (``elkai`` package, 10 runs; a
   bench-only tool, ``pip install elkai``) when installed, else the best of 2 long iterated local
-  searches (16 starts, 1000 kicks each).
+  searches (16 starts, ``20 N`` kicks each).
 
 Formations: ``circle`` (neighbours 1 m apart, 1 m/s tangential), ``grid`` (1 m spacing,
 ``ceil(sqrt N)`` columns, translating at 1 m/s) and ``random`` (uniform in a square of side
@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from swarmd.planning import EXACT_MAX_N, edge_costs, plan_attention, plan_cost
+from swarmd.planning import EXACT_MAX_N, edge_costs, plan_attention, plan_cost, tour_search
 from swarmd.planning import heuristic as gap_heuristic
 from swarmd.planning.costs import quantise, tour_to_targets
 
@@ -134,7 +134,7 @@ def _ils_tour(costs: FloatArray) -> tuple[int, ...]:
     ]
     best: tuple[int, ...] | None = None
     for seed in range(2):
-        tour = gap_heuristic.local_search(rounded, starts, kicks=1000, seed=1000 + seed)
+        tour = tour_search.iterated_local_search(rounded, starts, 20 * n, seed=1000 + seed)
         targets = tour_to_targets(tour.tolist())
         if best is None or plan_cost(costs, targets) < plan_cost(costs, best):
             best = targets

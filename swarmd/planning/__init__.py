@@ -1,4 +1,4 @@
-"""Graph-based attention planning (GAP): who observes whom. Pure numpy, no I/O.
+"""Graph-based attention planning (GAP): who observes whom. Pure numpy (+ numba kernels for large swarms), no I/O.
 
 ``plan_attention(positions, velocities, gamma1, gamma2) -> AttentionPlan``; see
 :mod:`swarmd.planning.gap` for the algorithm and the tie rule.
@@ -6,7 +6,7 @@
 
 from swarmd.planning.costs import edge_costs, is_single_cycle, plan_cost
 from swarmd.planning.fixed_vision import fixed_vision_neighbours
-from swarmd.planning.gap import EXACT_MAX_N, AttentionPlan, plan_attention
+from swarmd.planning.gap import EXACT_MAX_N, AttentionPlan, plan_attention, prepare
 
 __all__ = [
     "EXACT_MAX_N",
@@ -16,4 +16,5 @@ __all__ = [
     "is_single_cycle",
     "plan_attention",
     "plan_cost",
+    "prepare",
 ]

@@ -8,9 +8,9 @@ costs: GAP is an asymmetric travelling-salesman problem.
 * ``N = 2``: the mutual pair, the only plan.
 * ``3 <= N <= EXACT_MAX_N``: Held-Karp (:mod:`swarmd.planning.held_karp`), proven optimal.
   ``EXACT_MAX_N = 16`` comes from ``swarmd bench gap`` on the 2-core target machine: the exact
-  solve takes ~12-15 ms at N = 16, ~35-50 ms at 17 and ~100-140 ms at 18 (x2.5-3 per drone),
-  while the heuristic takes ~7 ms there and matched the exact optimum on every benchmark
-  instance of N = 17-20.
+  solve takes ~11-15 ms at N = 16, ~28-50 ms at 17 and ~80-140 ms at 18 (x2.5-3 per drone),
+  while the heuristic takes ~1 ms there and matched the exact optimum on every benchmark
+  instance of N = 17-20; up to 16 the proof of optimality is worth its time.
 * larger ``N``: assignment bound + patching + iterated local search
   (:mod:`swarmd.planning.heuristic`); ``optimal`` is True only when the cost meets the bound.
 
@@ -31,7 +31,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from swarmd.planning import held_karp, heuristic
+from swarmd.planning import held_karp, heuristic, tour_search
 from swarmd.planning.costs import (
     edge_costs,
     plan_cost,
@@ -116,6 +116,14 @@ def plan_attention(
     optimal = plan_cost(rounded, targets) <= bound
     lower = cost if optimal else min(bound * q, cost)
     return AttentionPlan(targets, cost, optimal, lower, cost - lower, "heuristic")
+
+
+def prepare(n_drones: int) -> None:
+    """Get the solver ``plan_attention`` will use for ``n_drones`` ready before it is needed:
+    the heuristic's compiled kernels take seconds to build on a cold disk cache, which must not
+    happen on the event loop in flight (``swarmd run`` calls this in a thread before READY)."""
+    if n_drones > EXACT_MAX_N:
+        tour_search.warm_up()
 
 
 def _canonical_orientation(rounded: np.ndarray, targets: tuple[int, ...]) -> tuple[int, ...]:

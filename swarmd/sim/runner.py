@@ -27,6 +27,7 @@ import numpy as np
 import structlog
 from numpy.typing import NDArray
 
+from swarmd import planning
 from swarmd.comms.codec import SwarmCodec
 from swarmd.comms.link import SwarmLink
 from swarmd.comms.messages import OPERATOR, Ack, CommandKind
@@ -350,6 +351,7 @@ class Simulation:
     # -- running ---------------------------------------------------------------------------------
     async def run(self) -> SimReport:
         wall0 = time.perf_counter()
+        planning.prepare(self.cfg.n_drones)
         self.drones = [await self._build_drone(i) for i in range(self.cfg.n_drones)]
         if self.opts.log_path is not None:
             self.recorder = FlightRecorder(self.opts.log_path)
