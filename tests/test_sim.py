@@ -3,6 +3,7 @@ flight log through replay. Every drone runs its real daemon; metrics come from t
 
 from __future__ import annotations
 
+import asyncio
 import json
 import subprocess
 import sys
@@ -12,7 +13,7 @@ import pytest
 
 from swarmd.config import load_config
 from swarmd.sim.replay import replay
-from swarmd.sim.runner import SimOptions, SimReport, run_simulation
+from swarmd.sim.runner import SimOptions, SimReport, Simulation, run_simulation
 
 from .conftest import REPO
 
@@ -29,8 +30,8 @@ def test_short_mission_meets_the_bounds(logged_run: tuple[SimReport, Path]) -> N
     m = report.metrics
     assert report.completed, report.phases
     assert report.faults == []
-    assert m["rmse_x"] < 0.06
-    assert m["rmse_y"] < 0.06
+    assert m["rmse_x"] < 0.05
+    assert m["rmse_y"] < 0.05
     assert m["angle_error_deg_mean"] < 2.0
     assert m["min_separation_m"] > 0.5  # safety.min_separation_m of circle4
     assert 0.2 < m["detection_fraction"] <= 1.0
@@ -63,9 +64,23 @@ def test_replay_reproduces_the_estimates(logged_run: tuple[SimReport, Path]) -> 
     out = replay(log)
     assert out["drones"] == 4
     assert out["error_samples"] > 1000
-    # the replay scores each estimate at its own time; the live run at the sampling instant
-    assert out["rmse_x"] == pytest.approx(report.metrics["rmse_x"], abs=0.015)
-    assert out["rmse_y"] == pytest.approx(report.metrics["rmse_y"], abs=0.015)
+    # both score each estimate against the truth at its own time; the replay scores every
+    # estimator frame, the live run the latest estimate every 50 ms
+    assert out["rmse_x"] == pytest.approx(report.metrics["rmse_x"], abs=0.004)
+    assert out["rmse_y"] == pytest.approx(report.metrics["rmse_y"], abs=0.004)
+
+
+def test_a_broken_simulator_fails_loudly_instead_of_reporting_a_frozen_world() -> None:
+    cfg = load_config(REPO / "configs" / "circle4.toml")
+    sim = Simulation(cfg, SimOptions(hold_s=1.0))
+
+    def broken_hook(now: float) -> None:
+        if now > 3.0:
+            raise ValueError("fault hook broke")
+
+    sim.hooks.append(broken_hook)
+    with pytest.raises(RuntimeError, match="world loop failed: ValueError"):
+        asyncio.run(sim.run())
 
 
 def test_replay_cli_rejects_a_non_log(tmp_path: Path) -> None:

@@ -30,7 +30,9 @@ def _tour_cost(costs: np.ndarray, tour: np.ndarray) -> float:
 
 @settings(max_examples=60, deadline=None)
 @given(seed=st.integers(0, 2**32 - 1), n=st.integers(5, 40), drone=st.integers(0, 39))
-def test_every_applied_move_lowers_the_cost_and_keeps_a_cycle(seed: int, n: int, drone: int) -> None:
+def test_every_applied_move_lowers_the_cost_and_keeps_a_cycle(
+    seed: int, n: int, drone: int
+) -> None:
     costs = _random_costs(seed, n)
     out_nb, in_nb = ts.neighbour_lists(costs, 10)
     t = np.random.default_rng(seed).permutation(n).astype(np.int64)

@@ -7,8 +7,10 @@ their reported velocity. Detections keep their capture times, which the estimato
 them to the frame time.
 
 Initialization (phase ``initializing``): frames are collected; once the window spans
-``init_window_s`` and every neighbour has been seen by a camera (ours or theirs) in it, eq.
-J_init is solved. Success publishes the estimate and the common-frame offset of this drone
+``init_window_s`` and every neighbour is connected to this drone by the window's detections
+(ours, theirs, or between other drones, relayed in their state messages: see
+:mod:`swarmd.estimation.relay`), eq. J_init is solved. Success publishes the estimate and the
+common-frame offset of this drone
 
     offset_i = start_0 - x_i0 - vio_i(t_init)        (offset_0 = start_0 - vio_0(t_init))
 
@@ -32,6 +34,7 @@ from swarmd.config.schema import nominal_starts_ned
 from swarmd.daemon.flight_task import InternalEvent
 from swarmd.daemon.state import DroneState, FrameOffset
 from swarmd.estimation import EstimatorInput, RelativeEstimator
+from swarmd.estimation.relay import connected
 from swarmd.flight.phases import Event
 from swarmd.runtime.clock import ticks
 from swarmd.runtime.datums import VioSample
@@ -93,6 +96,7 @@ class EstimatorTask:
         peer_vio: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
         peer_det: dict[int, NDArray[np.float64]] = {}
         peer_det_t: dict[int, float] = {}
+        relayed: dict[tuple[int, int], NDArray[np.float64]] = {}
         for j, topic in s.peers.items():
             snap = topic.latest
             if snap is None:
@@ -115,6 +119,10 @@ class EstimatorTask:
                 if p_ji is not None:
                     peer_det[j] = np.asarray(p_ji, dtype=np.float64)
                     peer_det_t[j] = rep.t
+                if not self.estimator.initialized:
+                    for k, p_jk in rep.detections.items():
+                        if k != self.i:
+                            relayed[(j, k)] = np.asarray(p_jk, dtype=np.float64)
         detections: dict[int, NDArray[np.float64]] = {}
         det_sigma: dict[int, float] = {}
         det_t: dict[int, float] = {}
@@ -141,18 +149,23 @@ class EstimatorTask:
             detection_sigmas=det_sigma,
             detection_times=det_t,
             peer_detection_times=peer_det_t,
+            relayed_detections=relayed,
         )
 
     def _try_initialize(self, now: float) -> None:
         window = self._window
         if not window or window[-1].t - window[0].t < self.cfg.estimator.init_window_s:
             return
-        seen = {j for w in window for j in (*w.detections, *w.peer_detections)}
-        missing = [j for j in self.state.neighbours if j not in seen]
+        reach = connected(self.i, self._detection_links())
+        missing = [j for j in self.state.neighbours if j not in reach]
         if missing:
             timeout = self.cfg.estimator.init_timeout_s
             if self._init_started is not None and now - self._init_started > timeout:
-                self._fail(now, f"no camera detection of drones {missing} in {timeout:.0f} s")
+                self._fail(
+                    now,
+                    f"no camera detection reaches drones {missing} "
+                    f"(directly or through neighbours) in {timeout:.0f} s",
+                )
             return
         x0 = self.estimator.initialize(list(window))
         unknown = [j for j in self.state.neighbours if not np.isfinite(x0[j]).all()]
@@ -168,6 +181,18 @@ class EstimatorTask:
         self.events.put_nowait(InternalEvent(Event.INIT_DONE, "relative positions initialized"))
         log.info("estimator.initialized", offset_ned=[round(float(v), 3) for v in offset])
         self._window.clear()
+
+    def _detection_links(self) -> dict[int, set[int]]:
+        """Who-saw-whom over the init window, both ways (own, peers' and relayed detections)."""
+        links: dict[int, set[int]] = {}
+        for w in self._window:
+            pairs = [(self.i, j) for j in w.detections]
+            pairs += [(j, self.i) for j in w.peer_detections]
+            pairs += list(w.relayed_detections)
+            for a, b in pairs:
+                links.setdefault(a, set()).add(b)
+                links.setdefault(b, set()).add(a)
+        return links
 
     def _own_vio_reset(self, now: float, vio: VioSample) -> None:
         """Own VIO jumped: keep the common-frame position continuous and re-anchor everyone.

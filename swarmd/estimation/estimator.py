@@ -42,6 +42,7 @@ from numpy.typing import NDArray
 from swarmd.estimation.config import EstimatorConfig
 from swarmd.estimation.inputs import CleanFrame, EstimatorInput, InputChecker
 from swarmd.estimation.range_filter import RangeFilter
+from swarmd.estimation.relay import compose_positions
 from swarmd.estimation.residuals import BlockStack, linear_residuals, solve
 from swarmd.runtime.datums import RelativeEstimate
 
@@ -52,6 +53,7 @@ PEER_DETECTION = "peer_detection"
 RANGE = "range"
 VIO = "vio"
 PRIOR = "prior"
+RELAYED = "relayed_detection"  # initialization only: through other drones' detections
 MEASUREMENT_BLOCKS = frozenset({DETECTION, PEER_DETECTION, RANGE, VIO})
 
 _MAD_TO_SIGMA = 1.4826
@@ -71,11 +73,16 @@ _VISION_ROBUST = np.array([True, True])
 
 @dataclass(frozen=True, slots=True)
 class _InitBlocks:
-    """One neighbour's J_init data: (p, sigma, age) of own and peer detections, gated ranges."""
+    """One neighbour's J_init data: (p, sigma, age) of own and peer detections, gated ranges.
+
+    ``relayed``: no camera pairs the two directly; ``own`` then holds the one position composed
+    through other drones' detections (:mod:`swarmd.estimation.relay`) with its sigma.
+    """
 
     own: list[tuple[NDArray[np.float64], float, float]]  # p_ij, sigma_m, age_s
     peer: list[tuple[NDArray[np.float64], float, float]]
     ranges: list[float]
+    relayed: bool = False
 
 
 class NotInitializedError(RuntimeError):
@@ -189,6 +196,7 @@ class RelativeEstimator:
 
         rows: list[int] = []
         blocks: list[_InitBlocks] = []
+        composed: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
         for j in self._neighbours:
             own = [f.detections[j] for f in frames if j in f.detections]
             peer = [f.peer_detections[j] for f in frames if j in f.peer_detections]
@@ -198,11 +206,17 @@ class RelativeEstimator:
             ]
             if seen:
                 self._last_meas_t[j] = max(seen)
-            if not own and not peer:
-                _log.warning("estimator_init_no_vision", self_index=self.self_index, peer=j)
-                continue
+            relayed = not own and not peer
+            if relayed:
+                if composed is None:
+                    composed = compose_positions(self.self_index, n, self.detection_edges(frames))
+                x_j, sigma_j = composed[0][j], float(composed[1][j])
+                if not np.isfinite(x_j).all():
+                    _log.warning("estimator_init_no_vision", self_index=self.self_index, peer=j)
+                    continue
+                own = [(x_j, sigma_j, 0.0)]
             rows.append(j)
-            blocks.append(_InitBlocks(own, peer, ranges))
+            blocks.append(_InitBlocks(own, peer, ranges, relayed))
 
         if rows:
             self._solve_init(rows, blocks)
@@ -474,6 +488,26 @@ class RelativeEstimator:
         self._anchor_pending[j] = False
         self._path_at_anchor_m[j] = (self._path_m[self.self_index], self._path_m[j])
 
+    def detection_edges(
+        self, frames: Sequence[CleanFrame]
+    ) -> list[tuple[int, int, NDArray[np.float64], float]]:
+        """The window's detections as graph edges ``(observer, target, p, sigma)``, one per pair:
+        the mean detection with the mean sigma. Not sigma / sqrt(count): a static pair's
+        detections share their error (marker pose bias), so repeating them proves little."""
+        i = self.self_index
+        by_pair: dict[tuple[int, int], list[tuple[NDArray[np.float64], float]]] = {}
+        for f in frames:
+            for j, (p, s, _) in f.detections.items():
+                by_pair.setdefault((i, j), []).append((p, s))
+            for j, (p, s, _) in f.peer_detections.items():
+                by_pair.setdefault((j, i), []).append((p, s))
+            for pair, ps in f.relayed.items():
+                by_pair.setdefault(pair, []).append(ps)
+        return [
+            (a, b, np.mean([p for p, _ in items], axis=0), float(np.mean([s for _, s in items])))
+            for (a, b), items in by_pair.items()
+        ]
+
     def _anchor_from_window(self, j: int, frames: list[CleanFrame]) -> None:
         """``c_j = x_ij^0 - mean(vio_j - vio_i)`` over the window, or pending if j's VIO is absent."""
         rel = [
@@ -547,7 +581,7 @@ class RelativeEstimator:
                     whitened_scatter=round(float(value), 2),
                 )
         for j, b in zip(rows, blocks, strict=True):
-            names = {DETECTION} if b.own else set()
+            names = {RELAYED if b.relayed else DETECTION} if b.own else set()
             names |= {PEER_DETECTION} if b.peer else set()
             names |= {RANGE} if b.ranges else set()
             self._blocks[j] = frozenset(names)

@@ -9,6 +9,9 @@ config's distance-based detection sigma per item (the vision layer's quality fig
 Optional ``*_times`` give a detection's capture time on this daemon's clock (seconds; default
 ``t``): the estimator moves a late detection to ``t`` with the relative velocity. Peer VIO is
 expected at ``t`` (the daemon extrapolates the last report with its velocity).
+``relayed_detections[(j, k)] = p_jk`` is neighbour j's detection of another drone k (k minus j,
+j's local NED), relayed in j's state message: the initialization composes them to reach drones
+that no camera pairs with this drone directly (:mod:`swarmd.estimation.relay`).
 """
 
 from __future__ import annotations
@@ -48,6 +51,7 @@ class EstimatorInput:
     peer_detection_sigmas: Mapping[int, float] = field(default_factory=dict)
     detection_times: Mapping[int, float] = field(default_factory=dict)
     peer_detection_times: Mapping[int, float] = field(default_factory=dict)
+    relayed_detections: Mapping[tuple[int, int], ArrayLike] = field(default_factory=dict)
 
 
 @dataclass(slots=True)
@@ -62,6 +66,7 @@ class CleanFrame:
     detections: dict[int, tuple[Vec3, float, float]]  # p_ij, sigma_m, age_s (t - capture time)
     peer_detections: dict[int, tuple[Vec3, float, float]]  # p_ji, sigma_m, age_s
     ranges: dict[int, float]
+    relayed: dict[tuple[int, int], tuple[Vec3, float]] = field(default_factory=dict)  # p_jk, sigma
 
 
 class InputChecker:
@@ -206,4 +211,19 @@ class InputChecker:
                 self.reject("range_out_of_range", peer=int(j), range_m=float(d))
             else:
                 frame.ranges[int(j)] = float(d)
+        for pair, p in inp.relayed_detections.items():
+            if not isinstance(pair, tuple) or len(pair) != 2:
+                self.reject("relayed_detection_malformed", pair=repr(pair))
+                continue
+            j, k = pair
+            if not (
+                self._peer_ok(j, "relayed_detection") and self._peer_ok(k, "relayed_detection")
+            ):
+                continue
+            if j == k:
+                self.reject("relayed_detection_self", peer=int(j))
+                continue
+            det = self._detection(p, int(j), {}, {}, frame.t, "relayed_detection")
+            if det is not None:
+                frame.relayed[(int(j), int(k))] = (det[0], det[1])
         return frame

@@ -2,8 +2,10 @@
 separation and detection coverage, all from the world's truth (common NED frame).
 
 * relative error: for every ordered pair (i, j) and every sample in which drone i is in the
-  formation phase and has an estimate of j, ``x_ij_hat - (p_j - p_i)``; RMSE and standard
-  deviation per horizontal axis (the paper's Table II);
+  formation phase and has an estimate of j, ``x_ij_hat(t) - (p_j(t) - p_i(t))`` with the truth
+  interpolated at the estimate's own time ``t`` (as a motion-capture comparison would do it, and
+  as ``swarmd replay`` scores); RMSE and standard deviation per horizontal axis (the paper's
+  Table II);
 * formation angle error: :class:`swarmd.control.metrics.FormationMetrics` over the reference's
   hold phase (circle formations);
 * detection fraction: share of formation-phase samples in which drone i's camera saw j within
@@ -13,6 +15,7 @@ separation and detection coverage, all from the world's truth (common NED frame)
 
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -22,6 +25,40 @@ from numpy.typing import NDArray
 from swarmd.control.formation import FormationReference
 from swarmd.control.formation import Phase as RefPhase
 from swarmd.control.metrics import FormationMetrics
+
+
+def interpolate_truth(
+    ts: list[float], pos: list[NDArray[np.float64]], t: float
+) -> NDArray[np.float64] | None:
+    """True positions ``(N, 3)`` at ``t``, linear between the samples ``ts`` (ascending); None
+    outside them."""
+    k = bisect.bisect_left(ts, t)
+    if k >= len(ts) or (k == 0 and ts[0] != t):
+        return None
+    if ts[k] == t:
+        return pos[k]
+    t0, t1 = ts[k - 1], ts[k]
+    w = (t - t0) / (t1 - t0)
+    return pos[k - 1] + w * (pos[k] - pos[k - 1])
+
+
+class TruthHistory:
+    """The last ``horizon_s`` seconds of true positions, for scoring estimates at their time."""
+
+    def __init__(self, horizon_s: float = 1.0) -> None:
+        self.horizon_s = horizon_s
+        self.t: list[float] = []
+        self.pos: list[NDArray[np.float64]] = []
+
+    def push(self, t: float, pos_ned: NDArray[np.float64]) -> None:
+        self.t.append(t)
+        self.pos.append(pos_ned)
+        if t - self.t[0] > 2.0 * self.horizon_s:  # trim in batches: O(1) amortised
+            keep = bisect.bisect_left(self.t, t - self.horizon_s)
+            del self.t[:keep], self.pos[:keep]
+
+    def at(self, t: float) -> NDArray[np.float64] | None:
+        return interpolate_truth(self.t, self.pos, t)
 
 
 @dataclass
@@ -83,12 +120,13 @@ class FlightMetrics:
         pos_ned: NDArray[np.float64],
         airborne: bool,
         in_formation: list[bool],
-        estimates: list[NDArray[np.float64] | None],
+        estimates: list[tuple[NDArray[np.float64], NDArray[np.float64]] | None],
         last_seen: NDArray[np.float64],
         ref_t: float | None,
     ) -> None:
-        """One sample: true positions (N, 3), per-drone formation flags and estimates (N, 3),
-        ``last_seen[i, j]`` = time drone i last detected j, ``ref_t`` = reference time."""
+        """One sample: true positions (N, 3) now, per-drone formation flags, per-drone estimates
+        as ``(x_hat (N, 3), true positions (N, 3) at the estimate's time)``, ``last_seen[i, j]`` =
+        time drone i last detected j, ``ref_t`` = reference time."""
         self.samples += 1
         n = self.n
         if airborne:
@@ -105,8 +143,9 @@ class FlightMetrics:
                 self.pair_samples[i, j] += 1
                 if t - last_seen[i, j] <= self.fresh_s:
                     self.pair_detected[i, j] += 1
-                if est is not None and np.isfinite(est[j]).all():
-                    self.errors.add(est[j] - (pos_ned[j] - pos_ned[i]))
+                if est is not None and np.isfinite(est[0][j]).all():
+                    true = est[1]
+                    self.errors.add(est[0][j] - (true[j] - true[i]))
         if (
             self._reference is not None
             and self.formation is not None

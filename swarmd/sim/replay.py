@@ -22,7 +22,7 @@ from pydantic import ValidationError
 from swarmd.config import SwarmConfig
 from swarmd.estimation import EstimatorInput, RelativeEstimator
 from swarmd.estimation.config import EstimatorConfig
-from swarmd.sim.metrics import RelativeErrors
+from swarmd.sim.metrics import RelativeErrors, interpolate_truth
 from swarmd.sim.recording import LogFormatError, read_log
 
 
@@ -124,7 +124,7 @@ def _replay_drone(
         x = est.update(f)
         if _phase_at(changes, f.t) != "formation":
             continue
-        true = _truth_at(truth_t, truth_pos, f.t)
+        true = interpolate_truth(truth_t, truth_pos, f.t)
         if true is None:
             continue
         for j in range(cfg.n_drones):
@@ -135,14 +135,3 @@ def _replay_drone(
 def _phase_at(changes: list[tuple[float, str]], t: float) -> str:
     k = bisect.bisect_right([c[0] for c in changes], t) - 1
     return changes[k][1] if k >= 0 else "idle"
-
-
-def _truth_at(
-    ts: list[float], pos: list[NDArray[np.float64]], t: float
-) -> NDArray[np.float64] | None:
-    k = bisect.bisect_left(ts, t)
-    if k == 0 or k >= len(ts):
-        return None
-    t0, t1 = ts[k - 1], ts[k]
-    w = (t - t0) / (t1 - t0) if t1 > t0 else 0.0
-    return pos[k - 1] + w * (pos[k] - pos[k - 1])

@@ -43,7 +43,7 @@ from swarmd.servo.driver import open_servo
 from swarmd.servo.link import SimulatedLink
 from swarmd.servo.simulated import SimulatedServo
 from swarmd.sim.autopilot import SimAutopilot
-from swarmd.sim.metrics import FlightMetrics
+from swarmd.sim.metrics import FlightMetrics, TruthHistory
 from swarmd.sim.ports import SimCamera, SimRadio, SimRanging, SimVio
 from swarmd.sim.recording import FlightRecorder
 from swarmd.sim.world import World
@@ -164,6 +164,7 @@ class Simulation:
         self.key = sim_key(self.opts.seed)
         self.drones: list[SimDrone] = []
         self.metrics = FlightMetrics(self.cfg.n_drones)
+        self.truth = TruthHistory()
         self.last_seen = np.full((self.cfg.n_drones, self.cfg.n_drones), -math.inf)
         self.recorder: FlightRecorder | None = None
         self.operator_radio = SimRadio(self.world, self.cfg.n_drones, self.clock)
@@ -244,6 +245,7 @@ class Simulation:
             for d in self.drones:
                 d.autopilot.tick()
             self.world.step(WORLD_DT_S)
+            self.truth.push(now + WORLD_DT_S, self.world.positions_ned())
             radios = [d.radio for d in self.drones] + [self.operator_radio]
             for receiver, payload, _t in self.world.radio.due(now):
                 radio = radios[receiver]
@@ -255,10 +257,12 @@ class Simulation:
     def _sample(self, now: float) -> None:
         pos = self.world.positions_ned()
         phases = [d.runtime.flight.phase.value for d in self.drones]
-        estimates = []
+        estimates: list[tuple[np.ndarray, np.ndarray] | None] = []
         for d in self.drones:
-            est = d.runtime.state.estimate.fresh(now, self.cfg.safety.estimate_timeout_s)
-            estimates.append(None if est is None else est.rel_pos_ned)
+            clock = self.drone_clock(d.index)
+            est = d.runtime.state.estimate.fresh(clock.now(), self.cfg.safety.estimate_timeout_s)
+            true = None if est is None else self.truth.at(est.t - clock.now() + now)
+            estimates.append(None if est is None or true is None else (est.rel_pos_ned, true))
         order = self.drones[0].runtime.flight.formation
         ref_t = None
         if order is not None:
@@ -275,7 +279,7 @@ class Simulation:
             tr.t.append(now)
             tr.pos_ned.append(pos.copy())
             est0 = estimates[0]
-            tr.est_01_ned.append(est0[1].copy() if est0 is not None else np.full(3, np.nan))
+            tr.est_01_ned.append(est0[0][1].copy() if est0 is not None else np.full(3, np.nan))
             tr.seen_01.append(now - self.last_seen[0, 1] <= self.metrics.fresh_s)
             tr.in_formation.append(phases[0] == "formation")
 
@@ -292,7 +296,7 @@ class Simulation:
                 rec.write(
                     f"/estimate/{d.index}",
                     now,
-                    {"t": now, "rel_pos_ned": est.tolist(), "phase": phase},
+                    {"t": now, "rel_pos_ned": est[0].tolist(), "phase": phase},
                 )
             sp = d.runtime.state.setpoint.value()
             if sp is not None:
@@ -370,13 +374,14 @@ class Simulation:
             n_drones=self.cfg.n_drones,
         )
         op_link = SwarmLink(op_codec, self.operator_radio, self.clock, source="operator")
-        background = [asyncio.create_task(self._world_loop()), asyncio.create_task(op_link.run())]
+        world = asyncio.create_task(self._world_loop())
+        background = [world, asyncio.create_task(op_link.run())]
         daemons = [asyncio.create_task(d.daemon.run(install_signals=False)) for d in self.drones]
         self.daemon_tasks = daemons
         for fault in self.opts.faults:
             self.hooks.append(fault.hook(self))
         mission = asyncio.create_task(self._operator(op_link))
-        while not mission.done() and self.clock.now() < self.opts.max_sim_s:
+        while not mission.done() and not world.done() and self.clock.now() < self.opts.max_sim_s:
             await self.clock.advance(1.0)
         completed = mission.done() and not mission.cancelled() and mission.result()
         if not mission.done():
@@ -390,6 +395,9 @@ class Simulation:
         await asyncio.gather(*background, mission, return_exceptions=True)
         if self.recorder is not None:
             self.recorder.close()
+        if not world.cancelled() and (error := world.exception()) is not None:
+            # the simulator itself broke (a fault hook or the world model): no result to report
+            raise RuntimeError(f"simulator world loop failed: {error!r}") from error
         faults = [
             f"drone {d.index} {f.task}: {f.message}"
             for d in self.drones
