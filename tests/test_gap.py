@@ -11,6 +11,7 @@ import pytest
 from swarmd.planning import (
     EXACT_MAX_N,
     AttentionPlan,
+    PlanCache,
     edge_costs,
     fixed_vision_neighbours,
     is_single_cycle,
@@ -261,3 +262,16 @@ def test_fixed_vision_on_the_papers_circle_misses_neighbours() -> None:
     seen = fixed_vision_neighbours(pos, 0.0, 0.0, HFOV)
     assert seen[0] == frozenset()
     assert seen[2] == frozenset({0, 1, 3})
+
+
+def test_plan_cache_solves_each_distinct_input_once() -> None:
+    rng = np.random.default_rng(8)
+    cache = PlanCache(maxsize=2)
+    a, b, c = (random_swarm(rng, 9) for _ in range(3))
+    first = cache.plan(*a)
+    assert cache.plan(a[0].copy(), a[1].copy()) is first and cache.hits == 1
+    assert first == plan_attention(*a)
+    assert cache.plan(*a, gamma1=2.0) is not first  # the weights are part of the key
+    cache.plan(*b)
+    cache.plan(*c)  # evicts the least recently used
+    assert cache.plan(*a) is not first and cache.hits == 1

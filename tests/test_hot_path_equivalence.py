@@ -12,7 +12,11 @@ from swarmd.estimation.residuals import BlockStack, _Evaluator
 from swarmd.vision.camera import CameraModel
 from swarmd.vision.chain import Attitude
 from swarmd.vision.detect import _argmin, _nanmax, _nanmin
-from swarmd.vision.scene import CameraPose, DronePose, VisibleMarker, occluded
+from swarmd.vision.markers import NORMALS_FRD, R_FRD_MK, drone_marker_corners_frd
+from swarmd.vision.scene import CameraPose, DronePose, VisibleMarker, facing_markers, occluded
+
+# camera optical axis (z) along body forward, x right, y down
+_R_FRD_CAM = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
 FISHEYE = CameraModel(
     fx=285.0, fy=285.0, cx=400.0, cy=300.0, distortion=(-0.01, 0.04, -0.04, 0.008), model="fisheye"
@@ -126,3 +130,60 @@ def test_float_occlusion_test_agrees_with_the_vector_one() -> None:
         assert ours == _occluded_reference(marker, pose, drones)
         hits += ours
     assert 0 < hits < 400
+
+
+def _facing_markers_reference(
+    pose: CameraPose, camera: CameraModel, drones: list[DronePose], skip: int | None
+) -> list[VisibleMarker]:
+    """The facing test drone by drone, as it was written before it was batched."""
+    corners_frd = drone_marker_corners_frd(0.12, 0.1)
+    out = []
+    for j, d in enumerate(drones):
+        if d.marker_id == skip:
+            continue
+        r_ned_frd = d.attitude.r_ned_frd()
+        normals_ned = NORMALS_FRD @ r_ned_frd.T
+        centres_ned = d.pos_ned + 0.12 * normals_ned
+        to_cam = pose.origin_ned - centres_ned
+        cos_view = (normals_ned * to_cam).sum(axis=1) / np.linalg.norm(to_cam, axis=1)
+        for k in np.flatnonzero(cos_view >= 0.05):
+            c_cam = pose.to_cam(d.pos_ned + corners_frd[k] @ r_ned_frd.T)
+            px, valid = camera.project(c_cam)
+            if (valid & camera.contains(px, margin_px=1.0)).all():
+                out.append(
+                    VisibleMarker(
+                        j, d.marker_id, int(k), c_cam, px,
+                        pose.r_ned_cam.T @ r_ned_frd @ R_FRD_MK[k],
+                        pose.to_cam(centres_ned[k]), float(cos_view[k]),
+                    )
+                )  # fmt: skip
+    return out
+
+
+def test_batched_facing_markers_match_the_drone_by_drone_test() -> None:
+    rng = np.random.default_rng(5)
+    found = 0
+    for _ in range(60):
+        drones = [
+            DronePose(
+                k + 1,
+                rng.uniform(-4.0, 4.0, 3) * [1.0, 1.0, 0.2],
+                Attitude(*rng.normal(0.0, 0.3, 2), rng.uniform(-math.pi, math.pi)),
+            )
+            for k in range(int(rng.integers(1, 12)))
+        ]
+        yaw = rng.uniform(-math.pi, math.pi)
+        pose = CameraPose(Attitude(0.0, 0.0, yaw).r_ned_frd() @ _R_FRD_CAM, np.zeros(3))
+        skip = int(rng.integers(0, 4))
+        ours = facing_markers(pose, FISHEYE, drones, marker_size_m=0.1, body_radius_m=0.12,
+                              skip_marker_id=skip)  # fmt: skip
+        theirs = _facing_markers_reference(pose, FISHEYE, drones, skip)
+        assert [(m.drone, m.face) for m in ours] == [(m.drone, m.face) for m in theirs]
+        for a, b in zip(ours, theirs, strict=True):
+            assert a.marker_id == b.marker_id
+            for x, y in ((a.corners_cam, b.corners_cam), (a.corners_px, b.corners_px),
+                         (a.r_cam_mk, b.r_cam_mk), (a.centre_cam, b.centre_cam)):  # fmt: skip
+                np.testing.assert_allclose(x, y, rtol=1e-12, atol=1e-12)
+            assert a.cos_view == pytest.approx(b.cos_view, rel=1e-12)
+        found += len(ours)
+    assert found > 50  # the scenes do put markers in view

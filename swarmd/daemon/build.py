@@ -36,7 +36,7 @@ from swarmd.config import SwarmConfig
 from swarmd.daemon.controller_task import ControllerTask
 from swarmd.daemon.estimator_task import EstimatorTask
 from swarmd.daemon.flight_task import FlightTask, InternalEvent
-from swarmd.daemon.planner_task import PlannerTask
+from swarmd.daemon.planner_task import Planner, PlannerTask
 from swarmd.daemon.ports import AutopilotPort, CameraPort, RangingPort, VioPort
 from swarmd.daemon.ranging_health import RangingHealth
 from swarmd.daemon.state import DroneState, OperatorAck, OperatorRequest
@@ -50,6 +50,7 @@ from swarmd.daemon.vision_tasks import (
     threaded_camera,
 )
 from swarmd.estimation.range_filter import RangeFilter
+from swarmd.planning import plan_attention
 from swarmd.runtime.clock import Clock
 from swarmd.runtime.datums import PeerReport, RangeSample
 from swarmd.runtime.supervisor import TaskContext, TaskSpec
@@ -153,9 +154,16 @@ class CommandInbox:
 
 
 def build_drone(
-    cfg: SwarmConfig, index: int, ports: DronePorts, clock: Clock, *, key: bytes
+    cfg: SwarmConfig,
+    index: int,
+    ports: DronePorts,
+    clock: Clock,
+    *,
+    key: bytes,
+    planner: Planner = plan_attention,
 ) -> DroneRuntime:
-    """Build drone ``index``'s state, links and supervised task specs."""
+    """Build drone ``index``'s state, links and supervised task specs (``planner``: see
+    :class:`~swarmd.daemon.planner_task.PlannerTask`)."""
     state = DroneState(index, cfg.n_drones)
     events: asyncio.Queue[InternalEvent] = asyncio.Queue(32)
     codec = SwarmCodec(
@@ -186,7 +194,7 @@ def build_drone(
         )
     rt = DroneRuntime(
         state, events, codec, link, command_link, flight,
-        EstimatorTask(cfg, state, events), ControllerTask(cfg, state, events), PlannerTask(cfg, state),
+        EstimatorTask(cfg, state, events), ControllerTask(cfg, state, events), PlannerTask(cfg, state, planner),
     )  # fmt: skip
 
     async def vio_task(ctx: TaskContext) -> None:

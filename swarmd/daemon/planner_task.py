@@ -8,6 +8,8 @@ target matters then (camera pointing), the formation term being inactive.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import structlog
 from numpy.typing import NDArray
@@ -15,11 +17,15 @@ from numpy.typing import NDArray
 from swarmd.config import SwarmConfig
 from swarmd.config.schema import nominal_starts_ned
 from swarmd.daemon.state import DroneState, PlanDatum
-from swarmd.planning import plan_attention
+from swarmd.planning import AttentionPlan, plan_attention
 from swarmd.runtime.clock import ticks
 from swarmd.runtime.supervisor import TaskContext
 
 log = structlog.get_logger(__name__)
+
+#: ``plan_attention(positions, velocities, gamma1, gamma2)`` or a stand-in with its result
+#: (:class:`~swarmd.planning.PlanCache`).
+Planner = Callable[[NDArray[np.float64], NDArray[np.float64], float, float], AttentionPlan]
 
 
 def nominal_positions_ned(cfg: SwarmConfig) -> NDArray[np.float64]:
@@ -32,9 +38,12 @@ def nominal_positions_ned(cfg: SwarmConfig) -> NDArray[np.float64]:
 class PlannerTask:
     """Publishes :class:`PlanDatum` every ``gap.replan_period_s`` (a new version on change)."""
 
-    def __init__(self, cfg: SwarmConfig, state: DroneState) -> None:
+    def __init__(
+        self, cfg: SwarmConfig, state: DroneState, planner: Planner = plan_attention
+    ) -> None:
         self.cfg = cfg
         self.state = state
+        self.planner = planner
         self.version = 0
         self._targets: tuple[int, ...] | None = None
         self._nominal = nominal_positions_ned(cfg)
@@ -59,7 +68,7 @@ class PlannerTask:
 
     def plan(self, now: float) -> PlanDatum:
         pos, vel = self.positions_velocities(now)
-        plan = plan_attention(pos, vel, self.cfg.gap.gamma1, self.cfg.gap.gamma2)
+        plan = self.planner(pos, vel, self.cfg.gap.gamma1, self.cfg.gap.gamma2)
         if plan.targets != self._targets:
             self.version += 1
             self._targets = plan.targets

@@ -6,11 +6,12 @@
 
 from swarmd.planning.costs import edge_costs, is_single_cycle, plan_cost
 from swarmd.planning.fixed_vision import fixed_vision_neighbours
-from swarmd.planning.gap import EXACT_MAX_N, AttentionPlan, plan_attention, prepare
+from swarmd.planning.gap import EXACT_MAX_N, AttentionPlan, PlanCache, plan_attention, prepare
 
 __all__ = [
     "EXACT_MAX_N",
     "AttentionPlan",
+    "PlanCache",
     "edge_costs",
     "fixed_vision_neighbours",
     "is_single_cycle",

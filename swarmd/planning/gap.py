@@ -25,6 +25,7 @@ returns the one with the smaller ``cycle``.
 
 from __future__ import annotations
 
+from collections import OrderedDict
 from dataclasses import dataclass
 from typing import Literal
 
@@ -116,6 +117,39 @@ def plan_attention(
     optimal = plan_cost(rounded, targets) <= bound
     lower = cost if optimal else min(bound * q, cost)
     return AttentionPlan(targets, cost, optimal, lower, cost - lower, "heuristic")
+
+
+class PlanCache:
+    """:func:`plan_attention` remembered by its exact inputs (the last ``maxsize`` of them).
+
+    Several drones in one process (the simulator) plan from the same formation reference at the
+    same instants: they share one cache and solve once. Same inputs, same plan, so sharing
+    changes nothing but the CPU time; a daemon on a real drone has no use for it.
+    """
+
+    def __init__(self, maxsize: int = 64) -> None:
+        self.maxsize = maxsize
+        self.hits = 0
+        self._plans: OrderedDict[bytes, AttentionPlan] = OrderedDict()
+
+    def plan(
+        self, positions: ArrayLike, velocities: ArrayLike, gamma1: float = 1.0, gamma2: float = 1.0
+    ) -> AttentionPlan:
+        x = np.ascontiguousarray(positions, dtype=np.float64)
+        v = np.ascontiguousarray(velocities, dtype=np.float64)
+        key = b"".join(
+            (str(x.shape).encode(), x.tobytes(), v.tobytes(), repr((gamma1, gamma2)).encode())
+        )
+        plan = self._plans.get(key)
+        if plan is not None:
+            self.hits += 1
+            self._plans.move_to_end(key)
+            return plan
+        plan = plan_attention(x, v, gamma1, gamma2)
+        self._plans[key] = plan
+        if len(self._plans) > self.maxsize:
+            self._plans.popitem(last=False)
+        return plan
 
 
 def prepare(n_drones: int) -> None:

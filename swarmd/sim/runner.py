@@ -165,6 +165,7 @@ class Simulation:
         self.drones: list[SimDrone] = []
         self.metrics = FlightMetrics(self.cfg.n_drones)
         self.truth = TruthHistory()
+        self.plans = planning.PlanCache()  # every drone plans from the same reference: solve once
         self.last_seen = np.full((self.cfg.n_drones, self.cfg.n_drones), -math.inf)
         self.recorder: FlightRecorder | None = None
         self.operator_radio = SimRadio(self.world, self.cfg.n_drones, self.clock)
@@ -217,7 +218,7 @@ class Simulation:
         camera.hidden = self.hidden_markers
         camera.blind = i in self.blind_from_start
         ports = DronePorts(vio, ranging, radio, autopilot, servo=device, camera=camera)
-        rt = build_drone(cfg, i, ports, clock, key=self.key)
+        rt = build_drone(cfg, i, ports, clock, key=self.key, planner=self.plans.plan)
         rt.state.detections.subscribe(self._seen_by(i))
         daemon = Daemon(
             cfg,

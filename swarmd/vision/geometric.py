@@ -22,7 +22,7 @@ from swarmd.vision.chain import CameraMount
 from swarmd.vision.detect import MarkerDetection, estimate_marker_pose
 from swarmd.vision.markers import NEXT_CORNER as _NEXT
 from swarmd.vision.markers import drone_marker_corners_frd
-from swarmd.vision.scene import CameraPose, DronePose, facing_markers, occluded
+from swarmd.vision.scene import CameraPose, DronePose, facing_markers, occluded_markers
 
 
 class GeometricCamera:
@@ -61,7 +61,7 @@ class GeometricCamera:
         """The markers ``observer``'s camera detects (``drones`` may include ``observer``)."""
         pose = CameraPose.of(observer, self.mount, servo_angle_rad)
         out: list[MarkerDetection] = []
-        for vm in facing_markers(
+        facing = facing_markers(
             pose,
             self.camera,
             drones,
@@ -69,8 +69,10 @@ class GeometricCamera:
             body_radius_m=self.body_radius_m,
             skip_marker_id=observer.marker_id,
             corners_frd=self._corners_frd,
-        ):
-            if occluded(vm, pose, drones, self.body_radius_m, observer.marker_id):
+        )
+        hidden = occluded_markers(facing, pose, drones, self.body_radius_m, observer.marker_id)
+        for vm, is_hidden in zip(facing, hidden, strict=True):
+            if is_hidden:
                 continue
             e = vm.corners_px - vm.corners_px[_NEXT]
             shortest = math.sqrt(float((e * e).sum(axis=1).min()))

@@ -86,42 +86,42 @@ def facing_markers(
     if corners_frd is None:
         corners_frd = drone_marker_corners_frd(body_radius_m, marker_size_m)
     out: list[VisibleMarker] = []
+    keep = [j for j, d in enumerate(drones) if d.marker_id != skip_marker_id]
+    if not keep:
+        return out
     origin, r_ned_cam = pose.origin_ned, pose.r_ned_cam
-    for j, d in enumerate(drones):
-        if d.marker_id == skip_marker_id:
-            continue
-        r_ned_frd = _r_ned_frd(d.attitude)
-        pos = np.asarray(d.pos_ned, dtype=np.float64)
-        normals_ned = NORMALS_FRD @ r_ned_frd.T
-        centres_ned = pos + body_radius_m * normals_ned
-        to_cam = origin - centres_ned
-        cos_view = _add(normals_ned * to_cam, axis=1) / np.maximum(
-            np.sqrt(_add(to_cam * to_cam, axis=1)), 1e-9
-        )
-        faces = np.flatnonzero(cos_view >= min_cos_view).tolist()
-        if not faces:
-            continue
-        c_cam = (pos + corners_frd[faces].reshape(-1, 3) @ r_ned_frd.T - origin) @ r_ned_cam
-        px, valid = camera.project(c_cam)
-        in_image = valid & camera.contains(px, margin_px=1.0)
-        inside: list[bool] = in_image.reshape(-1, 4).min(axis=1).tolist()  # all 4 corners
-        r_cam_frd = r_ned_cam.T @ r_ned_frd
-        for n, k in enumerate(faces):
-            if not inside[n]:
-                continue
-            rows = slice(4 * n, 4 * n + 4)
-            out.append(
-                VisibleMarker(
-                    drone=j,
-                    marker_id=d.marker_id,
-                    face=k,
-                    corners_cam=c_cam[rows],
-                    corners_px=px[rows],
-                    r_cam_mk=r_cam_frd @ R_FRD_MK[k],
-                    centre_cam=(centres_ned[k] - origin) @ r_ned_cam,
-                    cos_view=float(cos_view[k]),
-                )
+    # all drones at once: r[n] body FRD -> NED, normals[n, k] of face k in NED
+    r = np.stack([_r_ned_frd(drones[j].attitude) for j in keep])
+    pos = np.array([drones[j].pos_ned for j in keep], dtype=np.float64)
+    normals = np.einsum("nij,kj->nki", r, NORMALS_FRD)
+    centres = pos[:, None, :] + body_radius_m * normals
+    to_cam = origin - centres
+    cos_view = _add(normals * to_cam, axis=2) / np.maximum(
+        np.sqrt(_add(to_cam * to_cam, axis=2)), 1e-9
+    )
+    rows, faces = np.nonzero(cos_view >= min_cos_view)  # by drone, then face: the loop's order
+    if rows.size == 0:
+        return out
+    corners_ned = pos[rows, None, :] + np.einsum("mij,mcj->mci", r[rows], corners_frd[faces])
+    c_cam = (corners_ned - origin) @ r_ned_cam  # (M, 4, 3)
+    px, valid = camera.project(c_cam.reshape(-1, 3))
+    inside = _all((valid & camera.contains(px, margin_px=1.0)).reshape(-1, 4), axis=1)
+    px = px.reshape(-1, 4, 2)
+    for m in np.flatnonzero(inside).tolist():
+        n, k = int(rows[m]), int(faces[m])
+        j = keep[n]
+        out.append(
+            VisibleMarker(
+                drone=j,
+                marker_id=drones[j].marker_id,
+                face=k,
+                corners_cam=c_cam[m],
+                corners_px=px[m],
+                r_cam_mk=r_ned_cam.T @ r[n] @ R_FRD_MK[k],
+                centre_cam=(centres[n, k] - origin) @ r_ned_cam,
+                cos_view=float(cos_view[n, k]),
             )
+        )
     return out
 
 
@@ -134,26 +134,33 @@ def occluded(
 ) -> bool:
     """Whether another drone's body (a sphere of radius ``body_radius * sqrt 2``) hides the
     marker centre from the camera."""
-    tx, ty, tz = marker.centre_cam.tolist()
-    length = math.sqrt(tx * tx + ty * ty + tz * tz)
-    inv = 1.0 / max(length, 1e-9)
-    ux, uy, uz = tx * inv, ty * inv, tz * inv
-    radius = body_radius_m * _SQRT2
-    ox, oy, oz = pose.origin_ned.tolist()
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = pose.r_ned_cam.tolist()
-    for j, d in enumerate(drones):
-        if j == marker.drone or d.marker_id == skip_marker_id:
-            continue
-        px, py, pz = d.pos_ned[0] - ox, d.pos_ned[1] - oy, d.pos_ned[2] - oz
-        cx = px * r00 + py * r10 + pz * r20  # (p - origin) in the camera frame
-        cy = px * r01 + py * r11 + pz * r21
-        cz = px * r02 + py * r12 + pz * r22
-        along = cx * ux + cy * uy + cz * uz
-        if 0.0 < along < length:
-            ex, ey, ez = cx - along * ux, cy - along * uy, cz - along * uz
-            if math.sqrt(ex * ex + ey * ey + ez * ez) < radius:
-                return True
-    return False
+    return occluded_markers([marker], pose, drones, body_radius_m, skip_marker_id)[0]
+
+
+def occluded_markers(
+    markers: Sequence[VisibleMarker],
+    pose: CameraPose,
+    drones: Sequence[DronePose],
+    body_radius_m: float,
+    skip_marker_id: int | None = None,
+) -> list[bool]:
+    """:func:`occluded` for every marker at once: a drone's sphere hides a marker when its
+    centre lies between the camera and the marker centre, closer than the radius to that ray."""
+    if not markers:
+        return []
+    others = [j for j, d in enumerate(drones) if d.marker_id != skip_marker_id]
+    if not others:
+        return [False] * len(markers)
+    centres = (np.array([drones[j].pos_ned for j in others]) - pose.origin_ned) @ pose.r_ned_cam
+    target = np.array([m.centre_cam for m in markers])  # (M, 3)
+    length = np.sqrt(_add(target * target, axis=1))
+    u = target / np.maximum(length, 1e-9)[:, None]
+    along = u @ centres.T  # (M, N): distance along each ray of each drone centre
+    off = centres[None, :, :] - along[:, :, None] * u[:, None, :]
+    near = np.sqrt(_add(off * off, axis=2)) < body_radius_m * _SQRT2
+    hit = (along > 0.0) & (along < length[:, None]) & near
+    hit &= np.array(others)[None, :] != np.array([m.drone for m in markers])[:, None]
+    return _any(hit, axis=1).tolist()  # type: ignore[no-any-return]
 
 
 @functools.lru_cache(maxsize=256)
