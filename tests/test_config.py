@@ -59,10 +59,10 @@ def test_negative_gain(circle4_data: dict[str, Any]) -> None:
 def test_formation_outside_geofence(circle4_data: dict[str, Any]) -> None:
     data = copy.deepcopy(circle4_data)
     data["formation"]["size_m"] = 3.9
-    issues = _issues(data)
-    assert any(
-        i.startswith("formation: spans N -3.90..3.90 m, outside the geofence") for i in issues
-    )
+    assert _issues(data) == [
+        "formation: spans N -3.90..3.90 m, E -3.90..3.90 m, outside the geofence "
+        "N -4.00..4.00 m, E -4.00..4.00 m (with 0.25 m margin)"
+    ]
 
 
 def test_several_errors_are_all_reported(circle4_data: dict[str, Any]) -> None:

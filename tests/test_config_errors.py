@@ -1,9 +1,7 @@
 """Plausible config mistakes: each one gives exactly one clear line (TOML path: message).
 
 Every row starts from ``configs/circle4.toml`` (valid), makes one mistake a user could really
-write, and asserts the complete list of lines ``swarmd config check`` would print for it. Rows
-marked ``xfail(strict=True)`` state the wanted line where today's output is two lines or
-misleading; they need changes in ``swarmd/config/schema.py`` / ``loader.py`` (the lead's files).
+write, and asserts the complete list of lines ``swarmd config check`` would print for it.
 """
 
 from __future__ import annotations
@@ -132,20 +130,15 @@ MISTAKES: list[Any] = [
      ["formation: slots 0.30 m apart, below safety.min_separation_m 0.50 m"]),
     ("sitl backend over the uwb radio", put("vio.backend", "sitl"),
      ["vio.backend 'sitl' needs comms.transport 'udp' (the radio on loopback)"]),
-    # wanted, not yet: the lead's schema/loader
-    pytest.param(
-        "formation bigger than the geofence", formation(size_m=3.9),
-        ["formation: spans N -3.90..3.90 m, E -3.90..3.90 m, outside the geofence N -4.00..4.00 m, "
-         "E -4.00..4.00 m (with 0.25 m margin)"],
-        marks=pytest.mark.xfail(strict=True, reason="schema.py: one line per axis today"),
-    ),
-    pytest.param(
-        "start position with two numbers", put("drones.0.start_ned", [-1.5, -1.5]),
-        ["drones[0].start_ned: expected 3 numbers [north, east, down], got 2"],
-        marks=pytest.mark.xfail(
-            strict=True, reason="loader.py: reads 'drones[0].start_ned[2]: required key is missing'"
-        ),
-    ),
+    ("formation bigger than the geofence", formation(size_m=3.9),
+     ["formation: spans N -3.90..3.90 m, E -3.90..3.90 m, outside the geofence N -4.00..4.00 m, "
+      "E -4.00..4.00 m (with 0.25 m margin)"]),
+    ("start position with two numbers", put("drones.0.start_ned", [-1.5, -1.5]),
+     ["drones[0].start_ned: expected 3 numbers [north, east, down], got 2"]),
+    ("start position with one number", put("drones.1.start_ned", [0.5]),
+     ["drones[1].start_ned: expected 3 numbers [north, east, down], got 1"]),
+    ("start position with four numbers", put("drones.0.start_ned", [0.0, 0.0, 0.0, 1.0]),
+     ["drones[0].start_ned: expected 3 numbers [north, east, down], got 4"]),
 ]  # fmt: skip
 
 
@@ -162,19 +155,6 @@ def test_each_plausible_mistake_gives_one_clear_line(
     with pytest.raises(ConfigError) as info:
         parse_config(doc)
     assert [str(i) for i in info.value.issues] == lines, mistake
-
-
-def test_today_formation_outside_the_geofence_reads(circle4_data: Doc) -> None:
-    """The current two lines of the xfail row above (both clear, one per axis)."""
-    doc = copy.deepcopy(circle4_data)
-    doc["formation"]["size_m"] = 3.9
-    with pytest.raises(ConfigError) as info:
-        parse_config(doc)
-    assert [str(i) for i in info.value.issues] == [
-        f"formation: spans {axis} -3.90..3.90 m, outside the geofence -4.00..4.00 m "
-        "(with 0.25 m margin)"
-        for axis in "NE"
-    ]
 
 
 def test_the_mistakes_are_reported_by_config_check(tmp_path: Path, circle4_path: Path) -> None:

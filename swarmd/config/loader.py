@@ -43,11 +43,44 @@ def toml_path(loc: tuple[int | str, ...]) -> str:
     return out
 
 
+#: How a fixed-length vector's components read, by the frame suffix of its key.
+_AXES = {"_ned": "[north, east, down]", "_frd": "[forward, right, down]"}
+
+
+def _vector_issue(
+    loc: tuple[int | str, ...], err: Any, lengths: dict[tuple[int | str, ...], int]
+) -> ConfigIssue | None:
+    """A fixed-length vector (a tuple field) with too few or too many numbers, as one line;
+    None if ``err`` is not about one. ``lengths``: the vectors' lengths the missing-item errors
+    imply (a short vector gives one error per missing item)."""
+    short = err["type"] == "missing" and len(loc) >= 2 and isinstance(loc[-1], int)
+    long = err["type"] == "too_long" and err.get("ctx", {}).get("field_type") == "Tuple"
+    if not (short or long) or not isinstance(err.get("input"), list | tuple):
+        return None
+    key = loc[:-1] if short else loc
+    want = lengths[key] if short else int(err["ctx"]["max_length"])
+    axes = next((f" {a}" for sfx, a in _AXES.items() if str(key[-1]).endswith(sfx)), "")
+    return ConfigIssue(toml_path(key), f"expected {want} numbers{axes}, got {len(err['input'])}")
+
+
 def issues_from_validation(exc: ValidationError) -> list[ConfigIssue]:
-    """One :class:`ConfigIssue` per pydantic error; cross-checks joined by ``;`` are split up."""
+    """One :class:`ConfigIssue` per pydantic error; cross-checks joined by ``;`` are split up; a
+    vector with the wrong number of components is one line however many are missing."""
     issues: list[ConfigIssue] = []
-    for err in exc.errors(include_url=False):
-        loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p.startswith("function-")))
+    errors = [
+        (tuple(p for p in e["loc"] if not (isinstance(p, str) and p.startswith("function-"))), e)
+        for e in exc.errors(include_url=False)
+    ]
+    lengths: dict[tuple[int | str, ...], int] = {}
+    for loc, err in errors:
+        if err["type"] == "missing" and len(loc) >= 2 and isinstance(loc[-1], int):
+            lengths[loc[:-1]] = max(lengths.get(loc[:-1], 0), loc[-1] + 1)
+    for loc, err in errors:
+        vector = _vector_issue(loc, err, lengths)
+        if vector is not None:
+            if vector not in issues:
+                issues.append(vector)
+            continue
         msg = str(err["msg"]).removeprefix("Value error, ")
         if err["type"] == "extra_forbidden":
             msg = "unknown key"

@@ -185,12 +185,15 @@ def _formation_errors(cfg: SwarmConfig) -> list[str]:
     lo, hi = formation_extent_ned(cfg)
     g = cfg.safety.geofence
     margin = cfg.safety.min_separation_m / 2
-    for k, axis in enumerate("NED"):
-        if lo[k] - margin < g.min_ned[k] or hi[k] + margin > g.max_ned[k]:
-            errors.append(
-                f"formation: spans {axis} {lo[k]:.2f}..{hi[k]:.2f} m, outside the geofence "
-                f"{g.min_ned[k]:.2f}..{g.max_ned[k]:.2f} m (with {margin:.2f} m margin)"
-            )
+    outside = [
+        k for k in range(3) if lo[k] - margin < g.min_ned[k] or hi[k] + margin > g.max_ned[k]
+    ]
+    if outside:
+        spans = ", ".join(f"{'NED'[k]} {lo[k]:.2f}..{hi[k]:.2f} m" for k in outside)
+        fence = ", ".join(f"{'NED'[k]} {g.min_ned[k]:.2f}..{g.max_ned[k]:.2f} m" for k in outside)
+        errors.append(
+            f"formation: spans {spans}, outside the geofence {fence} (with {margin:.2f} m margin)"
+        )
     spacing = _min_slot_spacing(cfg)
     if spacing < cfg.safety.min_separation_m:
         errors.append(
