@@ -128,8 +128,8 @@ def test_a_drone_that_never_initializes_keeps_everyone_on_the_ground() -> None:
     assert not any(v.state.armed for v in sim.world.vehicles)
     assert all(v.state.landed for v in sim.world.vehicles)
     for i in (0, 1, 3):
-        assert any("no camera detection of drones [2]" in r for r in reasons(report, i)), reasons(
-            report, i
+        assert any("no camera detection reaches drones [2]" in r for r in reasons(report, i)), (
+            reasons(report, i)
         )
 
 
