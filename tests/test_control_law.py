@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from swarmd.control.config import ControlConfig, GeofenceConfig, SafetyConfig
@@ -91,6 +91,10 @@ def test_unsaturated_output_is_the_papers_law(
     w = observation_weights(4, RING, "gap")
     rel = true_rel(pos, i)
     out = controller().command(i, pos[i], vel[i], ref, rel, w)
+    # Offsets up to 0.3 m can bring two drones of the 1.41 m square within the separation
+    # shaping's reach; those outputs are shaped on purpose (tested below), not the bare law.
+    assume(not (out.accel_limited or out.speed_limited or out.separation_active))
+    assume(not out.geofence_active)
     consensus = sum(
         w[i, j] * (rel[j] - (ref.pos_ned[j] - ref.pos_ned[i])) for j in range(4) if j != i
     )
@@ -106,8 +110,6 @@ def test_unsaturated_output_is_the_papers_law(
     np.testing.assert_allclose(out.acc_ned, ref.acc_ned[i], atol=1e-12)
     expected_v = ref.vel_ned[i] + (KP * (ref.pos_ned[i] - pos[i]) + KF * consensus) / KV
     np.testing.assert_allclose(out.vel_ned, expected_v, atol=1e-12)
-    assert not (out.accel_limited or out.speed_limited or out.separation_active)
-    assert not out.geofence_active
 
 
 def test_on_reference_the_command_is_the_feed_forward() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import tracemalloc
 
 import numpy as np
 import pytest
@@ -88,3 +89,30 @@ def test_accumulator_counts_only_the_hold_phase_for_angles() -> None:
     assert summary["tracking_max_m"] == pytest.approx(2 * math.sin(0.1))
     assert summary["min_distance_m"] == pytest.approx(2 * math.sin((math.pi / 2 - 0.2) / 2))
     assert summary["samples"] == 2
+
+
+def test_angle_statistics_are_streamed_exactly_in_constant_memory() -> None:
+    rng = np.random.default_rng(4)
+    m = FormationMetrics(np.arange(4))
+    samples = []
+    for _ in range(200):
+        pos = circle(4) + np.c_[rng.normal(0.0, 0.05, (4, 2)), np.zeros(4)]
+        m.add(pos, circle(4), in_hold=True)
+        samples.append(angle_errors_deg(pos, np.arange(4)))
+    err = np.stack(samples)
+    stats = m.angle_stats()
+    assert stats is not None and stats.samples == 200
+    assert stats.mean_deg == pytest.approx(np.abs(err).mean(), rel=1e-12)
+    assert stats.max_deg == np.abs(err).max()
+    assert stats.std_deg == pytest.approx(err.std(), rel=1e-9)
+    # a long flight must not grow the accumulator (the old one kept every sample: ~150 B each)
+    pos, ref = circle(4) + 0.01, circle(4)
+    tracemalloc.start()
+    for _ in range(2000):  # numpy's own first-use caches settle here
+        m.add(pos, ref, in_hold=True)
+    before = tracemalloc.get_traced_memory()[0]
+    for _ in range(10_000):
+        m.add(pos, ref, in_hold=True)
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert grown < 20_000, f"{grown} bytes for 10000 samples"

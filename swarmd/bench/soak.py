@@ -100,20 +100,24 @@ class RandomFaults:
 
     def _window(self, sim: Simulation, now: float, state: dict[str, Any]) -> None:
         e = sim.metrics.errors
+        angle = sim.metrics.formation.angle if sim.metrics.formation is not None else None
         n0 = state.get("n0", 0)
         q0 = state.get("q0", np.zeros(2))
+        a0 = state.get("a0", (0, 0.0))
         n = e.n - n0
         if n > 0:
             rmse = np.sqrt((e.sum_sq_ne - q0) / n)
-            self.windows.append(
-                {
-                    "t_s": round(now, 1),
-                    "rmse_x": float(rmse[0]),
-                    "rmse_y": float(rmse[1]),
-                    "samples": n,
-                }
-            )
-        state.update(n0=e.n, q0=e.sum_sq_ne.copy(), window_t=now)
+            window: dict[str, float] = {
+                "t_s": round(now, 1),
+                "rmse_x": float(rmse[0]),
+                "rmse_y": float(rmse[1]),
+                "samples": n,
+            }
+            if angle is not None and angle.count > a0[0]:
+                window["angle_error_deg_mean"] = (angle.total_abs - a0[1]) / (angle.count - a0[0])
+            self.windows.append(window)
+        a_now = (angle.count, angle.total_abs) if angle is not None else (0, 0.0)
+        state.update(n0=e.n, q0=e.sum_sq_ne.copy(), a0=a_now, window_t=now)
         self.rss_mb.append((now, _rss_mb()))
 
 

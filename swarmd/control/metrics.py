@@ -110,17 +110,35 @@ def min_pairwise_distance(pos_ned: ArrayLike) -> PairDistance:
     return PairDistance(float(d[t, k]), int(t), int(ii[k]), int(jj[k]))
 
 
+class RunningStats:
+    """Sums of values, |values| and values^2, the largest |value|, and the counts."""
+
+    def __init__(self) -> None:
+        self.rows = 0
+        self.count = 0
+        self.total = self.total_abs = self.total_sq = self.max_abs = 0.0
+
+    def add(self, values: FloatArray) -> None:
+        self.rows += 1
+        self.count += values.size
+        self.total += float(values.sum())
+        mag = np.abs(values)
+        self.total_abs += float(mag.sum())
+        self.total_sq += float((values * values).sum())
+        self.max_abs = max(self.max_abs, float(mag.max()))
+
+
 class FormationMetrics:
     """Streaming accumulator for a flight: call :meth:`add` every tick, read :meth:`summary`.
 
-    Keeps the hold-phase samples for the angle statistics and running extremes for the rest, so a
-    long simulation does not store its whole trajectory.
+    Running sums and extremes only (the angle statistics too), so memory stays constant however
+    long the flight: a two-hour soak adds ~580 k angle samples.
     """
 
     def __init__(self, drone_in_slot: ArrayLike, *, circle: bool = True) -> None:
         self._order = np.asarray(drone_in_slot, dtype=np.intp)
         self._circle = circle
-        self._hold_errors: list[FloatArray] = []
+        self.angle = RunningStats()
         self._sq_sum = np.zeros(len(self._order))
         self._count = 0
         self._track_max = 0.0
@@ -149,7 +167,7 @@ class FormationMetrics:
             self._hold_sq_sum += err**2
             self._hold_count += 1
             if self._circle:
-                self._hold_errors.append(angle_errors_deg(p, self._order))
+                self.angle.add(angle_errors_deg(p, self._order))
         closest = min_pairwise_distance(p)
         if closest.distance_m < self.min_distance.distance_m:
             self.min_distance = PairDistance(
@@ -164,11 +182,12 @@ class FormationMetrics:
 
     def angle_stats(self) -> AngleErrorStats | None:
         """Hold-phase angle statistics (``None`` before any hold sample or off the circle)."""
-        if not self._hold_errors:
+        a = self.angle
+        if a.rows == 0:
             return None
-        err = np.stack(self._hold_errors)
-        mag = np.abs(err)
-        return AngleErrorStats(float(mag.mean()), float(mag.max()), float(err.std()), len(err))
+        mean = a.total / a.count
+        std = math.sqrt(max(a.total_sq / a.count - mean * mean, 0.0))
+        return AngleErrorStats(a.total_abs / a.count, a.max_abs, std, a.rows)
 
     def tracking_rms_m(self, *, hold_only: bool = False) -> float:
         """RMS tracking error over all drones (whole flight or hold phase)."""

@@ -209,7 +209,7 @@ class RelativeEstimator:
             relayed = not own and not peer
             if relayed:
                 if composed is None:
-                    composed = compose_positions(self.self_index, n, self.detection_edges(frames))
+                    composed = compose_positions(self.self_index, n, self._detection_edges(frames))
                 x_j, sigma_j = composed[0][j], float(composed[1][j])
                 if not np.isfinite(x_j).all():
                     _log.warning("estimator_init_no_vision", self_index=self.self_index, peer=j)
@@ -488,7 +488,7 @@ class RelativeEstimator:
         self._anchor_pending[j] = False
         self._path_at_anchor_m[j] = (self._path_m[self.self_index], self._path_m[j])
 
-    def detection_edges(
+    def _detection_edges(
         self, frames: Sequence[CleanFrame]
     ) -> list[tuple[int, int, NDArray[np.float64], float]]:
         """The window's detections as graph edges ``(observer, target, p, sigma)``, one per pair:
