@@ -63,9 +63,10 @@ def test_camera_blackout_30s_keeps_formation_on_uwb_and_vio() -> None:
     report, _ = fly("camera_blackout_30s", hold_s=36.0)
     assert report.completed
     kept_formation(report)
-    # VIO drift over 30 s without vision: the documented bound is 0.3 m (measured ~0.2 m)
-    assert report.metrics["rmse_x"] < 0.3
-    assert report.metrics["rmse_y"] < 0.3
+    # 30 s on UWB + VIO: the documented bound is 0.1 m (measured ~0.04 m). It was ~0.2 m while
+    # blind cameras kept broadcasting their last detections, which the others fused as current.
+    assert report.metrics["rmse_x"] < 0.1
+    assert report.metrics["rmse_y"] < 0.1
 
 
 def test_servo_unresponsive_and_hardware_error_are_reported() -> None:

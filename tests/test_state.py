@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from swarmd.runtime.datums import RangeSample, VioSample
+from swarmd.runtime.datums import Detection, RangeSample, VioSample
 from swarmd.runtime.state import Topic
 
 
@@ -47,3 +47,11 @@ async def test_wait_newer_wakes_on_publish() -> None:
     assert snap.value.t == 3.0
     # already newer: returns at once
     assert (await topic.wait_newer(0)).seq == 1
+
+
+def test_a_detection_is_carried_to_another_time_with_the_relative_velocity() -> None:
+    d = Detection(1.00, "camera", 2, np.array([2.0, 0.0, -0.1]), 0.04, n_markers=2)
+    later = d.at(1.05, np.array([-1.0, 2.0, 0.0]))  # neighbour closing in North, moving East
+    np.testing.assert_allclose(later.rel_pos_ned, [1.95, 0.1, -0.1])
+    assert later.t == 1.05 and later.peer == 2 and later.sigma_m == 0.04 and later.n_markers == 2
+    assert d.rel_pos_ned.tolist() == [2.0, 0.0, -0.1]  # the original is untouched

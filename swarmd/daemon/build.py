@@ -52,7 +52,7 @@ from swarmd.daemon.vision_tasks import (
 from swarmd.estimation.range_filter import RangeFilter
 from swarmd.planning import plan_attention
 from swarmd.runtime.clock import Clock
-from swarmd.runtime.datums import PeerReport, RangeSample
+from swarmd.runtime.datums import Detection, PeerReport, RangeSample, VioSample
 from swarmd.runtime.supervisor import TaskContext, TaskSpec
 from swarmd.servo.pointing import PointingController
 from swarmd.servo.task import ServoDevice, ServoTask
@@ -229,16 +229,34 @@ def build_drone(
         assert command_link is not None
         await command_link.run()
 
+    # The detections broadcast are the latest camera frame's, never older than two frame periods
+    # (+ capture latency): a camera that sees nothing, or is blind, publishes no new frame, and
+    # its last detections must not be relayed as current.
+    cam = cfg.drone(index).camera
+    detection_max_age_s = 2.0 / cam.fps + cam.capture_latency_s
+
+    def at_message_time(d: Detection, vio: VioSample, now: float) -> Detection:
+        """``p_ij`` carried from its capture time to the message's (``vio.t``) with the relative
+        velocity: receivers take a neighbour's detection as measured at the message time."""
+        peer = state.peers[d.peer].value() if d.peer in state.peers else None
+        if peer is None or now - peer.t > cfg.safety.peer_timeout_s:
+            return d
+        return d.at(vio.t, np.asarray(peer.vel_ned) - vio.vel_ned)
+
     def own_state(tick: float) -> StateMessage | None:
         vio = state.vio.value()
         if vio is None:
             return None
+        now = clock.now()
         frame = state.detections.value()
+        detections = []
+        if frame is not None and now - frame.t <= detection_max_age_s:
+            detections = [at_message_time(d, vio, now) for d in frame.detections.values()]
         phase = state.phase.value()
         plan = state.plan.value()
         return link.state_from(
             vio,
-            list(frame.detections.values()) if frame is not None else [],
+            detections,
             phase=phase.phase if phase is not None else "idle",
             plan_version=plan.version if plan is not None else 0,
         )

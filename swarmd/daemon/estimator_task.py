@@ -47,6 +47,9 @@ log = structlog.get_logger(__name__)
 #: for DIVERGED_AFTER_S means the estimator has diverged (a fault: the flight holds, then lands).
 INNOVATION_GATE_M = 0.5
 DIVERGED_AFTER_S = 1.0
+#: The frame consensus trusts a neighbour's VIO-drift figure this long after a detection of it.
+CONSENSUS_VISION_S = 1.0
+_VISION_BLOCKS = frozenset({"detection", "peer_detection"})
 
 
 class EstimatorTask:
@@ -72,6 +75,10 @@ class EstimatorTask:
         self.diverged = False
         self._window: deque[EstimatorInput] = deque()
         self._init_started: float | None = None
+        self._frame_base: NDArray[np.float64] | None = None  # offset from init and VIO resets
+        self._frame_corr = np.zeros(3)  # the consensus correction on top (see _frame_consensus)
+        self._t_last: float | None = None
+        self._vision_t = dict.fromkeys(state.neighbours, -np.inf)  # last detection either way
         self.last_input: EstimatorInput | None = None
         self.on_input: Callable[[EstimatorInput], None] | None = None  # e.g. the flight recorder
 
@@ -176,11 +183,54 @@ class EstimatorTask:
         start0 = self._starts[0]
         x_i0 = np.zeros(3) if self.i == 0 else x0[0]
         offset = start0 - x_i0 - np.asarray(vio_now, dtype=np.float64)
+        self._frame_base = offset
+        self._frame_corr = np.zeros(3)
         self.state.frame.publish(FrameOffset(now, "init", offset), now)
         self.state.estimate.publish(self.estimator.as_datum(), now)
         self.events.put_nowait(InternalEvent(Event.INIT_DONE, "relative positions initialized"))
         log.info("estimator.initialized", offset_ned=[round(float(v), 3) for v in offset])
         self._window.clear()
+
+    def _frame_consensus(self, now: float, dt: float) -> None:
+        """Keep the drones' common frames together as their VIO drifts apart.
+
+        Each drone's common-frame position is ``vio_i + offset_i``; VIO drift moves it away from
+        where the others have it, and the position feedback then bends the formation. With
+        ``d_ij = drift_i - drift_j`` from the estimator (:meth:`~swarmd.estimation.
+        RelativeEstimator.vio_drift`, over the ``m`` neighbours it knows), the correction
+
+            corr_i = -sum_j d_ij / (m + 1)      gives      drift_i + corr_i = mean drift,
+
+        the same for every drone, with no extra message: the swarm then drifts only as a whole.
+        Only neighbours a camera saw (either way) within ``CONSENSUS_VISION_S`` count: without
+        vision ``d_ij`` measures the blind estimate's own error, not drift; with none the
+        correction holds. It is applied through a first-order lag (``frame_consensus_tau_s``) and
+        a rate limit.
+        """
+        cfg = self.cfg.estimator
+        if cfg.frame_consensus_tau_s <= 0.0 or self._frame_base is None or dt <= 0.0:
+            return
+        for j in self.state.neighbours:
+            if self.estimator.quality(j).blocks_used & _VISION_BLOCKS:
+                self._vision_t[j] = now
+        d = self.estimator.vio_drift()
+        known = [
+            j
+            for j in self.state.neighbours
+            if now - self._vision_t[j] <= CONSENSUS_VISION_S and np.isfinite(d[j]).all()
+        ]
+        if not known:
+            return
+        target = -d[known].sum(axis=0) / (len(known) + 1)
+        step = (target - self._frame_corr) * min(1.0, dt / cfg.frame_consensus_tau_s)
+        limit = cfg.frame_consensus_max_mps * dt
+        norm = float(np.linalg.norm(step))
+        if norm > limit:
+            step *= limit / norm
+        self._frame_corr = self._frame_corr + step
+        self.state.frame.publish(
+            FrameOffset(now, "consensus", self._frame_base + self._frame_corr), now
+        )
 
     def _detection_links(self) -> dict[int, set[int]]:
         """Who-saw-whom over the init window, both ways (own, peers' and relayed detections)."""
@@ -204,9 +254,10 @@ class EstimatorTask:
         last = self._last_vio
         if last is not None:
             jump = vio.pos_ned - (last.pos_ned + last.vel_ned * (vio.t - last.t))
-        frame = self.state.frame.value()
-        if frame is not None:
-            self.state.frame.publish(FrameOffset(now, "vio_reset", frame.offset_ned - jump), now)
+        if self._frame_base is not None:
+            self._frame_base = self._frame_base - jump
+            offset = self._frame_base + self._frame_corr
+            self.state.frame.publish(FrameOffset(now, "vio_reset", offset), now)
         log.warning(
             "estimator.own_vio_reset", reset_count=vio.reset_count, jump_ned=jump.round(3).tolist()
         )
@@ -251,9 +302,12 @@ class EstimatorTask:
         if self.on_input is not None:
             self.on_input(inp)
         if self.estimator.initialized:
+            dt = inp.t - self._t_last if self._t_last is not None else 0.0
+            self._t_last = inp.t
             x = self.estimator.update(inp)
             self.state.estimate.publish(self.estimator.as_datum(), now)
             self._check_innovation(now, x)
+            self._frame_consensus(now, dt)
             return
         phase = self.state.phase.value()
         if phase is None or phase.phase != "initializing":

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import enum
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -71,6 +71,11 @@ class Detection:
     sigma_m: float
     n_markers: int = 1
     reproj_err_px: float = 0.0
+
+    def at(self, t: float, rel_vel_ned: Vec3) -> Detection:
+        """This detection carried to time ``t`` at the relative velocity ``v_j - v_i`` (local
+        NED, m/s): ``p_ij(t) = p_ij(self.t) + (v_j - v_i) (t - self.t)``."""
+        return replace(self, t=t, rel_pos_ned=self.rel_pos_ned + rel_vel_ned * (t - self.t))
 
 
 @dataclass(frozen=True, slots=True)
