@@ -185,6 +185,7 @@ class EstimatorTask:
         offset = start0 - x_i0 - np.asarray(vio_now, dtype=np.float64)
         self._frame_base = offset
         self._frame_corr = np.zeros(3)
+        self._t_last = None
         self.state.frame.publish(FrameOffset(now, "init", offset), now)
         self.state.estimate.publish(self.estimator.as_datum(), now)
         self.events.put_nowait(InternalEvent(Event.INIT_DONE, "relative positions initialized"))
