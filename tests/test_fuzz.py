@@ -369,6 +369,18 @@ def _check_decoded(m: Any) -> None:
         assert 0 <= m.estimate_quality <= 1 and 0 <= m.link_quality <= 1
 
 
+def _decode_or_count(data: bytes, now: float) -> tuple[Any, Any]:
+    """Drone 0's codec and what it decoded from ``data``: the message, or None after a refusal,
+    which must be counted exactly once."""
+    rx = codec(0)
+    try:
+        return rx, rx.decode(data, now=now)
+    except MessageError as exc:
+        kind = exc.kind
+    assert rx.rejections == {kind: 1} and rx.accepted == 0  # refused and counted once
+    return rx, None
+
+
 @fuzz(400)
 @given(index=st.integers(0, len(GENUINE) - 1), ops=st.lists(mutation, min_size=1, max_size=5))
 def test_mutated_genuine_messages_are_refused_and_counted(
@@ -376,15 +388,8 @@ def test_mutated_genuine_messages_are_refused_and_counted(
 ) -> None:
     original = GENUINE[index]
     data = _mutate(original, ops)
-    rx = codec(0)
-    try:
-        m = rx.decode(data, now=10.0)
-    except MessageError as exc:
-        kind = exc.kind
-    else:
-        kind = None
-    if kind is not None:
-        assert rx.rejections == {kind: 1} and rx.accepted == 0  # refused and counted once
+    _, m = _decode_or_count(data, now=10.0)
+    if m is None:
         return
     assert data == original  # only an unchanged message verifies
     _check_decoded(m)
@@ -422,15 +427,8 @@ def test_authentic_but_arbitrary_contents_only_raise_message_errors(
     kind, body = kind_body
     msg = struct.pack("<BBHBIq", 1, kind, SWARM_ID, sender, seq, t_us) + body
     data = msg + _tag(sender, msg)
-    rx = codec(0)
-    try:
-        m = rx.decode(data, now=1000.0)
-    except MessageError as exc:
-        kind = exc.kind
-    else:
-        kind = None
-    if kind is not None:
-        assert rx.rejections == {kind: 1} and rx.accepted == 0
+    rx, m = _decode_or_count(data, now=1000.0)
+    if m is None:
         return
     _check_decoded(m)
     assert rx.accepted == 1

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import asyncio
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import structlog
@@ -192,7 +192,7 @@ class EstimatorTask:
         log.info("estimator.initialized", offset_ned=[round(float(v), 3) for v in offset])
         self._window.clear()
 
-    def _frame_consensus(self, now: float, dt: float) -> None:
+    def _frame_consensus(self, now: float, dt: float, blocks: Sequence[frozenset[str]]) -> None:
         """Keep the drones' common frames together as their VIO drifts apart.
 
         Each drone's common-frame position is ``vio_i + offset_i``; VIO drift moves it away from
@@ -212,7 +212,7 @@ class EstimatorTask:
         if cfg.frame_consensus_tau_s <= 0.0 or self._frame_base is None or dt <= 0.0:
             return
         for j in self.state.neighbours:
-            if self.estimator.quality(j).blocks_used & _VISION_BLOCKS:
+            if blocks[j] & _VISION_BLOCKS:  # this frame's blocks of row j
                 self._vision_t[j] = now
         d = self.estimator.vio_drift()
         known = [
@@ -306,9 +306,10 @@ class EstimatorTask:
             dt = inp.t - self._t_last if self._t_last is not None else 0.0
             self._t_last = inp.t
             x = self.estimator.update(inp)
-            self.state.estimate.publish(self.estimator.as_datum(), now)
+            datum = self.estimator.as_datum()
+            self.state.estimate.publish(datum, now)
             self._check_innovation(now, x)
-            self._frame_consensus(now, dt)
+            self._frame_consensus(now, dt, datum.blocks_used)
             return
         phase = self.state.phase.value()
         if phase is None or phase.phase != "initializing":

@@ -246,17 +246,18 @@ class Simulation:
             for d in self.drones:
                 d.autopilot.tick()
             self.world.step(WORLD_DT_S)
-            self.truth.push(now + WORLD_DT_S, self.world.positions_ned())
+            pos = self.world.positions_ned()
+            self.truth.push(now + WORLD_DT_S, pos)
             radios = [d.radio for d in self.drones] + [self.operator_radio]
             for receiver, payload, _t in self.world.radio.due(now):
                 radio = radios[receiver]
                 radio.inbox.put(payload, radio.clock.now())  # stamped on the receiver's clock
             k += 1
             if k % round(METRICS_DT_S / WORLD_DT_S) == 0:
-                self._sample(now)
+                self._sample(now, pos)
 
-    def _sample(self, now: float) -> None:
-        pos = self.world.positions_ned()
+    def _sample(self, now: float, pos: np.ndarray) -> None:
+        """One metrics sample at ``now`` of the true positions ``pos`` (after this step)."""
         phases = [d.runtime.flight.phase.value for d in self.drones]
         estimates: list[tuple[np.ndarray, np.ndarray] | None] = []
         for d in self.drones:
