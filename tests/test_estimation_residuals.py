@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from swarmd.estimation.residuals import (
     BlockStack,
+    _evaluate_row,
     _Evaluator,
     huber_rho,
     huber_weight,
@@ -114,6 +115,52 @@ def test_gradient_of_the_robust_cost_matches_finite_differences() -> None:
     _, _, grad = _Evaluator(blocks, 1.5).evaluate(x)
     num = numeric_jacobian(lambda v: robust_cost(v, blocks, 1.5), x)
     np.testing.assert_allclose(grad, num, rtol=1e-5, atol=1e-4)
+
+
+def test_compiled_row_evaluation_matches_the_numpy_evaluator() -> None:
+    """The solver's kernel computes J, H and g term for term like :class:`_Evaluator`, also for
+    non-unit signs, absent blocks and points inside and beyond the Huber knee."""
+    rng = np.random.default_rng(4)
+    for m_rows, sign in (
+        (7, np.array([-1.0, 1.0, -1.0, -1.0])),
+        (5, np.array([-2.0, 0.5, 1.0, -1.0])),
+    ):
+        blocks = random_stack(rng, m_rows)
+        blocks = BlockStack(sign, *(getattr(blocks, f) for f in BlockStack.__slots__[1:]))
+        x = rng.uniform(-3.0, 3.0, (m_rows, 3))
+        x[0] = 0.0  # the range Jacobian's zero-norm branch
+        want = _Evaluator(blocks, 1.5).evaluate(x)
+        cost, hess, grad = np.empty(m_rows), np.empty((m_rows, 3, 3)), np.empty((m_rows, 3))
+        for m in range(m_rows):
+            _evaluate_row(
+                m,
+                x[m],
+                blocks.lin_sign,
+                blocks.lin_offset,
+                blocks.lin_inv_var,
+                blocks.lin_robust,
+                blocks.range_m,
+                blocks.range_inv_var,
+                1.5,
+                cost,
+                hess,
+                grad,
+            )
+        for got, ref in zip((cost, hess, grad), want, strict=True):
+            np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-9)
+
+
+def test_the_cost_never_rises_from_the_warm_start() -> None:
+    """Step halving: from any warm start every row ends at or below its starting cost, even with
+    gross outliers and a single iteration."""
+    rng = np.random.default_rng(5)
+    for _ in range(50):
+        blocks = random_stack(rng, 6)
+        x0 = rng.uniform(-10.0, 10.0, (6, 3))
+        for iterations in (1, 3, 20):
+            sol = solve(x0, blocks, huber_k=1.5, max_iterations=iterations, tolerance_m=1e-9)
+            assert np.all(sol.cost <= robust_cost(x0, blocks, 1.5) * (1 + 1e-12) + 1e-15)
+            np.testing.assert_allclose(sol.cost, robust_cost(sol.x, blocks, 1.5), rtol=1e-12)
 
 
 def test_converges_from_a_bad_warm_start_to_the_minimiser() -> None:

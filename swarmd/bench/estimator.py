@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 
-from swarmd.estimation import EstimatorConfig, RelativeEstimator
+from swarmd.estimation import EstimatorConfig, RelativeEstimator, prepare
 from swarmd.estimation.residuals import BlockStack, solve
 from swarmd.estimation.synthetic import CircleScenario, circle_flight, evaluate
 from swarmd.runtime.logging import configure_logging
@@ -276,6 +276,7 @@ def _print_accuracy(rows: list[dict[str, Any]], args: argparse.Namespace) -> Non
 
 def run(args: argparse.Namespace) -> int:
     configure_logging(fmt="console", level=args.log_level)
+    prepare()  # the solver kernel is compiled before READY in flight: not part of any timing
     timing = [] if args.no_timing else [_timing_row(n, args.timing_s) for n in args.drones]
     solver = [] if args.no_timing else _solver_rows(args.drones, args.solver_repeats)
     accuracy = [] if args.no_accuracy else _accuracy_rows(args)

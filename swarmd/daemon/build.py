@@ -28,6 +28,7 @@ from typing import TypeVar
 import numpy as np
 import structlog
 
+from swarmd import estimation, planning
 from swarmd.comms.codec import SwarmCodec
 from swarmd.comms.link import SwarmLink
 from swarmd.comms.messages import Ack, Command, CommandKind, Reason, StateMessage
@@ -151,6 +152,13 @@ class CommandInbox:
         self.answered[ack.command_id] = ack
         while len(self.answered) > _ANSWERS_KEPT:
             self.answered.popitem(last=False)
+
+
+def prepare_kernels(n_drones: int) -> None:
+    """Compile (or load from the disk cache) the numeric kernels a drone of a swarm of
+    ``n_drones`` will run: seconds when cold, so never on the event loop in flight."""
+    estimation.prepare()
+    planning.prepare(n_drones)
 
 
 def build_drone(

@@ -6,10 +6,9 @@ import asyncio
 
 import structlog
 
-from swarmd import planning
 from swarmd.config import SwarmConfig
 from swarmd.daemon.app import Daemon
-from swarmd.daemon.build import build_drone
+from swarmd.daemon.build import build_drone, prepare_kernels
 from swarmd.daemon.drivers import open_ports
 from swarmd.daemon.flight_task import InternalEvent
 from swarmd.flight.phases import Event
@@ -26,7 +25,7 @@ CRITICAL_TASKS = frozenset({"vio", "estimator", "controller", "planner"})
 async def run_daemon(cfg: SwarmConfig, index: int, key: bytes, clock: Clock | None = None) -> int:
     """Open the drivers, build the tasks, run until signalled; returns the exit code."""
     clock = clock or MonotonicClock()
-    await asyncio.to_thread(planning.prepare, cfg.n_drones)
+    await asyncio.to_thread(prepare_kernels, cfg.n_drones)
     opened = await open_ports(cfg, index, clock)
     runtime = build_drone(cfg, index, opened.ports, clock, key=key)
 

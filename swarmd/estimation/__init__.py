@@ -13,6 +13,7 @@ from swarmd.estimation.config import EstimatorConfig, RangeFilterConfig
 from swarmd.estimation.estimator import NeighbourQuality, NotInitializedError, RelativeEstimator
 from swarmd.estimation.inputs import EstimatorInput
 from swarmd.estimation.range_filter import RangeFilter, RangeFilterOutput
+from swarmd.estimation.residuals import prepare
 
 __all__ = [
     "EstimatorConfig",
@@ -23,4 +24,5 @@ __all__ = [
     "RangeFilterConfig",
     "RangeFilterOutput",
     "RelativeEstimator",
+    "prepare",
 ]

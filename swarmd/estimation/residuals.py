@@ -21,7 +21,7 @@ sigma_b^2`` and the cost is ``J = 1/2 sum_b rho_b(e_b^2)``, with ``rho(s) = s`` 
 and the Huber loss ``rho(s) = s`` (``s <= k^2``), ``2 k sqrt(s) - k^2`` (beyond) for robust ones.
 The solver is iteratively reweighted Gauss-Newton: weights ``w_b = rho'(e_b^2) / sigma_b^2``,
 normal equations ``H dx = -g`` with ``H = sum w_b J_b^T J_b`` and ``g = sum w_b J_b^T r_b``, a
-batched 3x3 solve per iteration, step halving where the cost would rise, and ``H^-1`` (the
+3x3 Cholesky solve per row and iteration, step halving where the cost would rise, and ``H^-1`` (the
 Gauss-Newton covariance, m^2) at the solution.
 """
 
@@ -31,6 +31,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
+
+from swarmd.jit import jit
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -185,35 +187,250 @@ def solve(
     guarantee it with the motion prior, or by requiring a vision block. Rows whose step would raise
     the cost take halved steps (at most a few times; a row that still cannot improve stays put).
     Stops after taking a Gauss-Newton step below ``tolerance_m`` in every row (without another
-    evaluation: the covariance ``H^-1`` is the one from just before that last step).
+    evaluation: the covariance ``H^-1`` is the one from just before that last step). The loop is
+    a compiled kernel (:func:`_gauss_newton`); :class:`_Evaluator` is the same cost in numpy.
 
     Raises:
         ValueError: a row has no linear block.
     """
     if not bool((blocks.lin_inv_var.sum(axis=1) > 0.0).all()):
         raise ValueError("every row needs at least one linear block (H would be singular)")
-    ev = _Evaluator(blocks, huber_k)
-    x = np.array(x0, dtype=np.float64, copy=True)
-    cost, hess, grad = ev.evaluate(x)
+    f64 = np.float64
+    x = np.array(x0, dtype=f64, order="C", copy=True)
+    rows = x.shape[0]
+    cost, cov = np.empty(rows), np.empty((rows, 3, 3))
+    iterations = _gauss_newton(
+        x,
+        np.ascontiguousarray(blocks.lin_sign, f64),
+        np.ascontiguousarray(blocks.lin_offset, f64),
+        np.ascontiguousarray(blocks.lin_inv_var, f64),
+        np.ascontiguousarray(blocks.lin_robust, np.bool_),
+        np.ascontiguousarray(blocks.range_m, f64),
+        np.ascontiguousarray(blocks.range_inv_var, f64),
+        float(huber_k),
+        int(max_iterations),
+        float(tolerance_m),
+        cost,
+        cov,
+    )
+    return Solution(x=x, cov=cov, cost=cost, iterations=int(iterations))
+
+
+def prepare() -> None:
+    """Compile the solver kernel now (or load it from the disk cache): seconds when cold."""
+    blocks = BlockStack(
+        lin_sign=np.array([-1.0, 1.0]),
+        lin_offset=np.array([[[1.0, 0.0, 0.0], [-1.0, 0.0, 0.0]]]),
+        lin_inv_var=np.ones((1, 2)),
+        lin_robust=np.array([True, False]),
+        range_m=np.ones((1, 1)),
+        range_inv_var=np.ones((1, 1)),
+    )
+    solve(np.zeros((1, 3)), blocks, huber_k=1.0, max_iterations=3, tolerance_m=1e-6)
+
+
+# -- compiled kernel -------------------------------------------------------------------------
+# Scalar loops over the rows of the stack; the math is _Evaluator's, term for term.
+
+
+@jit
+def _evaluate_row(
+    m: int,
+    x: FloatArray,
+    sign: FloatArray,
+    offset: FloatArray,
+    iv_lin: FloatArray,
+    robust_lin: BoolArray,
+    range_m: FloatArray,
+    iv_rng: FloatArray,
+    k: float,
+    cost: FloatArray,
+    hess: FloatArray,
+    grad: FloatArray,
+) -> None:
+    """``J``, ``H`` and ``g`` of row ``m`` at ``x`` (a 3-vector) into ``cost[m]``, ``hess[m]``,
+    ``grad[m]``."""
+    x0, x1, x2 = x[0], x[1], x[2]
+    rho_sum = 0.0
+    h_lin = 0.0  # H_lin = sum_l w_l s_l^2 I
+    g0 = g1 = g2 = 0.0  # g_lin = sum_l w_l s_l r_l
+    for ell in range(sign.shape[0]):
+        iv = iv_lin[m, ell]
+        if iv == 0.0:
+            continue
+        s = sign[ell]
+        r0 = s * x0 + offset[m, ell, 0]
+        r1 = s * x1 + offset[m, ell, 1]
+        r2 = s * x2 + offset[m, ell, 2]
+        e2 = (r0 * r0 + r1 * r1 + r2 * r2) * iv
+        e = np.sqrt(e2)
+        if robust_lin[ell] and e > k:
+            rho_sum += 2.0 * k * e - k * k
+            w = (k / e) * iv
+        else:
+            rho_sum += e2
+            w = iv
+        h_lin += w * s * s
+        ws = w * s
+        g0 += ws * r0
+        g1 += ws * r1
+        g2 += ws * r2
+    norm = np.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+    if norm > _MIN_NORM_M:
+        j0, j1, j2 = x0 / norm, x1 / norm, x2 / norm
+    else:
+        j0 = j1 = j2 = 0.0
+    w_rng = 0.0
+    wr_rng = 0.0
+    for q in range(range_m.shape[1]):
+        iv = iv_rng[m, q]
+        if iv == 0.0:
+            continue
+        r = norm - range_m[m, q]
+        e2 = r * r * iv
+        e = np.sqrt(e2)
+        if e > k:  # range blocks are all robust
+            rho_sum += 2.0 * k * e - k * k
+            w = (k / e) * iv
+        else:
+            rho_sum += e2
+            w = iv
+        w_rng += w
+        wr_rng += w * r
+    cost[m] = 0.5 * rho_sum
+    jac = (j0, j1, j2)
+    for a in range(3):
+        for b in range(3):
+            hess[m, a, b] = w_rng * jac[a] * jac[b]
+        hess[m, a, a] += h_lin
+    grad[m, 0] = g0 + wr_rng * j0
+    grad[m, 1] = g1 + wr_rng * j1
+    grad[m, 2] = g2 + wr_rng * j2
+
+
+@jit
+def _cholesky3(a: FloatArray, out: FloatArray) -> None:
+    """Lower Cholesky factor of the symmetric positive definite 3x3 ``a`` into ``out``."""
+    l00 = np.sqrt(a[0, 0])
+    l10 = a[1, 0] / l00
+    l20 = a[2, 0] / l00
+    l11 = np.sqrt(a[1, 1] - l10 * l10)
+    l21 = (a[2, 1] - l20 * l10) / l11
+    l22 = np.sqrt(a[2, 2] - l20 * l20 - l21 * l21)
+    out[:] = 0.0
+    out[0, 0], out[1, 0], out[2, 0] = l00, l10, l20
+    out[1, 1], out[2, 1], out[2, 2] = l11, l21, l22
+
+
+@jit
+def _cholesky_solve3(c: FloatArray, b0: float, b1: float, b2: float) -> tuple[float, float, float]:
+    """``A^-1 b`` from the Cholesky factor ``c`` of ``A`` (forward, then back substitution)."""
+    y0 = b0 / c[0, 0]
+    y1 = (b1 - c[1, 0] * y0) / c[1, 1]
+    y2 = (b2 - c[2, 0] * y0 - c[2, 1] * y1) / c[2, 2]
+    z2 = y2 / c[2, 2]
+    z1 = (y1 - c[2, 1] * z2) / c[1, 1]
+    z0 = (y0 - c[1, 0] * z1 - c[2, 0] * z2) / c[0, 0]
+    return z0, z1, z2
+
+
+@jit
+def _gauss_newton(
+    x: FloatArray,
+    sign: FloatArray,
+    offset: FloatArray,
+    iv_lin: FloatArray,
+    robust_lin: BoolArray,
+    range_m: FloatArray,
+    iv_rng: FloatArray,
+    k: float,
+    max_iterations: int,
+    tolerance_m: float,
+    cost: FloatArray,
+    cov: FloatArray,
+) -> int:
+    """The iteration of :func:`solve`, in place on ``x``; fills ``cost`` and ``cov``, returns
+    the iterations used. All rows step together (one shared stopping test); each row halves its
+    own step while its cost would rise."""
+    rows = x.shape[0]
+    hess = np.empty((rows, 3, 3))
+    grad = np.empty((rows, 3))
+    new_cost = np.empty(rows)
+    new_hess = np.empty((rows, 3, 3))
+    new_grad = np.empty((rows, 3))
+    step = np.empty((rows, 3))
+    trial = np.empty(3)
+    chol = np.empty((3, 3))
+    for m in range(rows):
+        _evaluate_row(
+            m, x[m], sign, offset, iv_lin, robust_lin, range_m, iv_rng, k, cost, hess, grad
+        )
     iterations = 0
-    for iterations in range(1, max_iterations + 1):  # noqa: B007 - reported in the Solution
-        step = -np.linalg.solve(hess, grad[:, :, None])[:, :, 0]
-        if float(np.abs(step).max(initial=0.0)) < tolerance_m:
-            x = x + step  # a last, tiny step: H (and the covariance) from just before it
+    for it in range(1, max_iterations + 1):
+        iterations = it
+        largest = 0.0
+        for m in range(rows):
+            _cholesky3(hess[m], chol)
+            s0, s1, s2 = _cholesky_solve3(chol, -grad[m, 0], -grad[m, 1], -grad[m, 2])
+            step[m, 0], step[m, 1], step[m, 2] = s0, s1, s2
+            largest = max(largest, abs(s0), abs(s1), abs(s2))
+        if largest < tolerance_m:
+            for m in range(rows):
+                for a in range(3):
+                    x[m, a] += step[m, a]
             break
-        new_cost, new_hess, new_grad = ev.evaluate(x + step)
-        worse = new_cost > cost * (1.0 + 1e-12) + 1e-15
-        halvings = 0
-        while _any(worse, axis=None):
-            if halvings == _MAX_HALVINGS:
-                step = np.where(worse[:, None], 0.0, step)
-                new_cost, new_hess, new_grad = ev.evaluate(x + step)
-                break
-            step = np.where(worse[:, None], 0.5 * step, step)
-            new_cost, new_hess, new_grad = ev.evaluate(x + step)
-            worse = new_cost > cost * (1.0 + 1e-12) + 1e-15
-            halvings += 1
-        x = x + step
-        cost, hess, grad = new_cost, new_hess, new_grad
-    cov: FloatArray = np.linalg.inv(hess).astype(np.float64, copy=False)
-    return Solution(x=x, cov=cov, cost=cost, iterations=iterations)
+        for m in range(rows):
+            halvings = 0
+            while True:
+                for a in range(3):
+                    trial[a] = x[m, a] + step[m, a]
+                _evaluate_row(
+                    m,
+                    trial,
+                    sign,
+                    offset,
+                    iv_lin,
+                    robust_lin,
+                    range_m,
+                    iv_rng,
+                    k,
+                    new_cost,
+                    new_hess,
+                    new_grad,
+                )
+                if not new_cost[m] > cost[m] * (1.0 + 1e-12) + 1e-15:
+                    break
+                if halvings == _MAX_HALVINGS:  # cannot improve: stay put
+                    for a in range(3):
+                        step[m, a] = 0.0
+                    _evaluate_row(
+                        m,
+                        x[m],
+                        sign,
+                        offset,
+                        iv_lin,
+                        robust_lin,
+                        range_m,
+                        iv_rng,
+                        k,
+                        new_cost,
+                        new_hess,
+                        new_grad,
+                    )
+                    break
+                for a in range(3):
+                    step[m, a] *= 0.5
+                halvings += 1
+            for a in range(3):
+                x[m, a] += step[m, a]
+            cost[m] = new_cost[m]
+            hess[m] = new_hess[m]
+            grad[m] = new_grad[m]
+    eye = np.eye(3)
+    for m in range(rows):
+        _cholesky3(hess[m], chol)
+        for b in range(3):
+            cov[m, 0, b], cov[m, 1, b], cov[m, 2, b] = _cholesky_solve3(
+                chol, eye[0, b], eye[1, b], eye[2, b]
+            )
+    return iterations

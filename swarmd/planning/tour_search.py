@@ -23,23 +23,15 @@ is exact in float64 and every drone computes the same cycle.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any, TypeVar, cast
+from typing import Any, cast
 
-import numba
 import numpy as np
 from numpy.typing import NDArray
 
+from swarmd.jit import jit as _jit
 from swarmd.planning.costs import FloatMatrix
 
 IntArray = NDArray[np.int64]
-
-_F = TypeVar("_F", bound=Callable[..., Any])
-
-
-def _jit(fn: _F) -> _F:
-    """Compile ``fn`` in nopython mode on first use (cached on disk, see ``NUMBA_CACHE_DIR``)."""
-    return cast(_F, numba.njit(cache=True, nogil=True)(fn))
 
 
 @_jit

@@ -34,7 +34,7 @@ from swarmd.comms.messages import OPERATOR, Ack, CommandKind
 from swarmd.comms.operator import command_and_collect
 from swarmd.config import SwarmConfig
 from swarmd.daemon.app import Daemon
-from swarmd.daemon.build import DronePorts, DroneRuntime, build_drone
+from swarmd.daemon.build import DronePorts, DroneRuntime, build_drone, prepare_kernels
 from swarmd.daemon.state import DetectionFrame, PhaseDatum
 from swarmd.runtime.clock import Clock, VirtualClock, ticks
 from swarmd.runtime.notify import SdNotifier
@@ -357,7 +357,7 @@ class Simulation:
     # -- running ---------------------------------------------------------------------------------
     async def run(self) -> SimReport:
         wall0 = time.perf_counter()
-        planning.prepare(self.cfg.n_drones)
+        prepare_kernels(self.cfg.n_drones)
         self.drones = [await self._build_drone(i) for i in range(self.cfg.n_drones)]
         if self.opts.log_path is not None:
             self.recorder = FlightRecorder(self.opts.log_path)
