@@ -8,6 +8,16 @@ from typing import Any
 
 import pytest
 
+from swarmd.daemon.build import prepare_kernels
+
+
+def pytest_sessionstart(session: pytest.Session) -> None:
+    """Compile the numeric kernels (or load them from the disk cache) once per test process, as
+    the daemon does before READY: a cold compile takes seconds, which must not fall inside a
+    real-time test on a fresh clone."""
+    prepare_kernels(100)  # > EXACT_MAX_N: the GAP heuristic's kernels too
+
+
 REPO = Path(__file__).resolve().parent.parent
 SHARED = REPO.parent / "shared"
 

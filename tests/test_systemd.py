@@ -56,9 +56,10 @@ def test_unit_has_the_safety_relevant_settings() -> None:
     assert settings["MemoryDenyWriteExecute"] == ["no"]  # numba writes machine code
 
 
-def test_gap_kernels_are_cached_where_numba_cache_dir_points(tmp_path: Path) -> None:
+def test_kernels_are_cached_where_numba_cache_dir_points(tmp_path: Path) -> None:
+    """What ``swarmd run`` compiles before READY lands in the service's cache directory."""
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path)}
-    code = "from swarmd import planning; planning.prepare(planning.EXACT_MAX_N + 1)"
+    code = "from swarmd.daemon.build import prepare_kernels; prepare_kernels(17)"
     subprocess.run([sys.executable, "-c", code], env=env, check=True, timeout=300)
-    cached = list(tmp_path.rglob("tour_search.*.nbi"))
-    assert cached, "no numba cache index written"
+    for module in ("residuals", "tour_search"):
+        assert list(tmp_path.rglob(f"{module}.*.nbi")), f"no numba cache index for {module}"
