@@ -2,8 +2,10 @@
 
 All vectors are in drone i's local NED frame (metres). The unknown of one row is ``x = x_ij``, the
 position of neighbour j relative to drone i. Given the frame's measurements the rows are
-independent, so the solver works on a stack of ``M`` rows at once (numpy broadcasting, no Python
-loop over neighbours).
+independent, so the solver works on a stack of ``M`` rows at once. The blocks and their cost are
+written in numpy (:class:`_Evaluator`, the reference the tests check everything against); the
+iteration itself is a compiled kernel doing the same sums row by row (a numpy solve spent ~0.5 ms
+per frame on array overhead for 3x3 systems, the kernel ~10 us).
 
 Block kinds (the paper's eq. J; ``s`` is the block's sign):
 
