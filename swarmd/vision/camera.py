@@ -28,6 +28,8 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from swarmd.jit import jit
+
 if TYPE_CHECKING:
     from swarmd.vision.config import CameraConfig
 
@@ -209,11 +211,28 @@ class CameraModel:
 
 
 def _invert_fisheye(theta_d: Array, k: Array) -> Array:
-    """Solve ``theta (1 + k1 theta^2 + ... + k4 theta^8) = theta_d`` for theta (Newton)."""
-    theta = theta_d.copy()
-    for _ in range(12):
-        t2 = theta * theta
-        f = theta * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])))) - theta_d
-        df = 1.0 + t2 * (3 * k[0] + t2 * (5 * k[1] + t2 * (7 * k[2] + t2 * 9 * k[3])))
-        theta = theta - f / np.where(np.abs(df) < 1e-9, 1e-9, df)
-    return theta
+    """Solve ``theta (1 + k1 theta^2 + ... + k4 theta^8) = theta_d`` for theta (Newton from
+    ``theta = theta_d``, at most 12 steps, stopping once a step is below 1e-15 rad)."""
+    flat = np.ascontiguousarray(theta_d, dtype=np.float64).reshape(-1)
+    out = np.empty_like(flat)
+    _invert_fisheye_kernel(flat, np.ascontiguousarray(k, dtype=np.float64)[:4], out)
+    return out.reshape(np.shape(theta_d))
+
+
+@jit
+def _invert_fisheye_kernel(theta_d: Array, k: Array, out: Array) -> None:
+    k1, k2, k3, k4 = k[0], k[1], k[2], k[3]
+    for n in range(theta_d.shape[0]):
+        target = theta_d[n]
+        theta = target
+        for _ in range(12):
+            t2 = theta * theta
+            f = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4)))) - target
+            df = 1.0 + t2 * (3 * k1 + t2 * (5 * k2 + t2 * (7 * k3 + t2 * 9 * k4)))
+            if abs(df) < 1e-9:
+                df = 1e-9
+            step = f / df
+            theta -= step
+            if abs(step) < 1e-15:
+                break
+        out[n] = theta
