@@ -115,10 +115,28 @@ class RandomFaults:
             }
             if angle is not None and angle.count > a0[0]:
                 window["angle_error_deg_mean"] = (angle.total_abs - a0[1]) / (angle.count - a0[0])
+            spread = frame_spread_m(sim)
+            if spread is not None:
+                window["frame_spread_m"] = spread
             self.windows.append(window)
         a_now = (angle.count, angle.total_abs) if angle is not None else (0, 0.0)
         state.update(n0=e.n, q0=e.sum_sq_ne.copy(), a0=a_now, window_t=now)
         self.rss_mb.append((now, _rss_mb()))
+
+
+def frame_spread_m(sim: Simulation) -> float | None:
+    """How far the drones' common frames disagree right now, horizontally, metres: each drone's
+    frame offset is its common-frame position minus its true position, and the spread is the
+    largest distance of one offset from their mean (0 when every frame is the same translate of
+    the world). ``None`` until every drone has a frame and a VIO sample."""
+    offsets = []
+    for i, drone in enumerate(sim.drones):
+        frame, vio = drone.runtime.state.frame.value(), drone.runtime.state.vio.value()
+        if frame is None or vio is None:
+            return None
+        offsets.append(frame.to_common(vio.pos_ned)[:2] - sim.world.state(i).pos_ned[:2])
+    dev = np.asarray(offsets) - np.mean(offsets, axis=0)
+    return float(np.sqrt((dev * dev).sum(axis=1)).max())
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
