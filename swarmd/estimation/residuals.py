@@ -402,26 +402,10 @@ def _gauss_newton(
                 )
                 if not new_cost[m] > cost[m] * (1.0 + 1e-12) + 1e-15:
                     break
-                if halvings == _MAX_HALVINGS:  # cannot improve: stay put
-                    for a in range(3):
-                        step[m, a] = 0.0
-                    _evaluate_row(
-                        m,
-                        x[m],
-                        sign,
-                        offset,
-                        iv_lin,
-                        robust_lin,
-                        range_m,
-                        iv_rng,
-                        k,
-                        new_cost,
-                        new_hess,
-                        new_grad,
-                    )
-                    break
+                # halve; after _MAX_HALVINGS, stay put (x itself is never worse: the loop ends)
+                scale = 0.0 if halvings == _MAX_HALVINGS else 0.5
                 for a in range(3):
-                    step[m, a] *= 0.5
+                    step[m, a] *= scale
                 halvings += 1
             for a in range(3):
                 x[m, a] += step[m, a]
