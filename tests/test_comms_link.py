@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from swarmd.comms import OPERATOR, Ack, Command, CommandKind, Reason, StateMessage, SwarmCodec
+from swarmd.comms.codec import STATE_FIXED_LEN, VERSION
 from swarmd.comms.link import SwarmLink
 from swarmd.comms.transport import ReceiveQueue, TransportClosedError
 from swarmd.comms.udp import UdpTransport
@@ -120,7 +121,8 @@ async def test_state_command_and_ack_over_loopback_multicast(
     assert (back.sender, back.command_id, back.reason) == (1, 9, Reason.BAD_PHASE)
 
     # a forged datagram on the medium: counted, nothing delivered
-    await d0.transport.send(b"\x01\x01\x03\x00" + bytes(56))  # 60 B, sender 0
+    forged = bytes([VERSION, 1, 3, 0]) + bytes(STATE_FIXED_LEN - 4)  # a state from drone 0
+    await d0.transport.send(forged)
     await until(lambda: d1.codec.rejections["tag"] == 1)
     stats = d1.stats(d1.clock.now())
     assert stats.rejected["tag"] == 1 and stats.sent == 2 and stats.accepted >= 1

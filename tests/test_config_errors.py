@@ -130,6 +130,9 @@ MISTAKES: list[Any] = [
      ["formation: slots 0.30 m apart, below safety.min_separation_m 0.50 m"]),
     ("sitl backend over the uwb radio", put("vio.backend", "sitl"),
      ["vio.backend 'sitl' needs comms.transport 'udp' (the radio on loopback)"]),
+    ("link payload too small for the swarm", put("comms.max_payload_bytes", 80),
+     ["drones: 4 drones need 93 B state messages (seeing every neighbour), beyond the 80 B link "
+      "payload"]),
     ("formation bigger than the geofence", formation(size_m=3.9),
      ["formation: spans N -3.90..3.90 m, E -3.90..3.90 m, outside the geofence N -4.00..4.00 m, "
       "E -4.00..4.00 m (with 0.25 m margin)"]),

@@ -468,29 +468,3 @@ def test_initialization_recovers_any_static_geometry(
     ]
     x0 = RelativeEstimator(self_index=i, n_drones=n).initialize(window)
     np.testing.assert_allclose(x0, pos_rel, atol=1e-7)
-
-
-def test_vio_drift_is_what_the_fused_estimate_disagrees_with_vio_by() -> None:
-    est = initialized()
-    np.testing.assert_allclose(est.vio_drift()[1:], 0.0, atol=1e-9)
-    drift = np.zeros((3, 3))
-    for k in range(1, 101):  # drone 1's VIO walks 0.2 m North; the cameras see the truth
-        drift[1] = [0.002 * k, 0.0, 0.0]
-        est.update(static_frame(2.0 + k * DT, vio_pos=drift))
-    d = est.vio_drift()
-    x = est.estimate()
-    assert d[0].tolist() == [0.0, 0.0, 0.0]
-    # d_ij = x_ij - (vio_j - vio_i) - c_j: here (x_01 - truth) - 0.2 m along North
-    np.testing.assert_allclose(d[1], x[1] - START_NED[1] - [0.2, 0.0, 0.0], atol=1e-9)
-    # standing still the VIO block is still trusted (no path flown), so the estimate gives a
-    # little way; the cameras keep most of the truth: d_01 = drift_0 - drift_1 mostly
-    assert -0.2 < d[1, 0] < -0.12
-    np.testing.assert_allclose(d[2], 0.0, atol=0.01)
-    # a re-anchor (drone 1 reported a reset) keeps the drift found so far
-    est.reset_vio_offset(1)
-    est.update(static_frame(4.02, vio_pos=drift))
-    est.update(static_frame(4.04, vio_pos=drift))
-    after = est.vio_drift()[1]
-    # (kept, not restarted at 0; freed from the old anchor's pull it moves towards -0.2 m)
-    assert -0.21 < after[0] <= d[1, 0] + 1e-6
-    np.testing.assert_allclose(after[1:], 0.0, atol=0.01)

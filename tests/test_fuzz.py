@@ -55,7 +55,7 @@ from swarmd.comms import (
     SwarmCodec,
     derive_sender_key,
 )
-from swarmd.comms.codec import TAG_LEN
+from swarmd.comms.codec import HEADER_LEN, STATE_FIXED_LEN, TAG_LEN, VERSION
 from swarmd.comms.link import SwarmLink
 from swarmd.comms.messages import ALL_DRONES, PHASES
 from swarmd.comms.udp import UdpTransport
@@ -267,6 +267,7 @@ def test_nlink_buffer_bounded_on_endless_waiting_candidates(waiter: bytes) -> No
 KEY = b"fuzzing swarm key, 32 bytes long"
 SWARM_ID = 7
 N = 8
+_STATE_BODY = STATE_FIXED_LEN - HEADER_LEN - TAG_LEN  # the fixed part after the header
 
 
 def codec(index: int, **kw: Any) -> SwarmCodec:
@@ -396,10 +397,11 @@ def test_mutated_genuine_messages_are_refused_and_counted(
 
 
 structured_body = st.one_of(
-    # state: 27 B fixed part (its last byte the detection count) + 7 B per detection
+    # state: 39 B fixed part (its last byte the detection count) + 7 B per detection
     st.integers(0, N).flatmap(
         lambda n: st.tuples(
-            st.binary(min_size=26, max_size=26), st.binary(min_size=7 * n, max_size=7 * n)
+            st.binary(min_size=_STATE_BODY - 1, max_size=_STATE_BODY - 1),
+            st.binary(min_size=7 * n, max_size=7 * n),
         ).map(lambda p, n=n: (1, p[0] + bytes([n]) + p[1]))
     ),
     # command: 11 B fixed part (its last byte the start count) + 6 B per start position
@@ -425,7 +427,7 @@ def test_authentic_but_arbitrary_contents_only_raise_message_errors(
 ) -> None:
     """Bodies signed with the right key: the parser behind the tag sees arbitrary bytes."""
     kind, body = kind_body
-    msg = struct.pack("<BBHBIq", 1, kind, SWARM_ID, sender, seq, t_us) + body
+    msg = struct.pack("<BBHBIq", VERSION, kind, SWARM_ID, sender, seq, t_us) + body
     data = msg + _tag(sender, msg)
     rx, m = _decode_or_count(data, now=1000.0)
     if m is None:
@@ -460,7 +462,9 @@ async def test_per_sender_state_stays_bounded_when_every_index_floods() -> None:
                 body[1], body[4] = kind_byte, sender  # forged: tag fails (or header refused)
                 yield bytes(body)
             # signed with the right key for any index: outsiders are refused by their index
-            header = struct.pack("<BBHBIq", 1, 1, SWARM_ID, sender, int(t * 1e3), int(t * 1e6))
+            header = struct.pack(
+                "<BBHBIq", VERSION, 1, SWARM_ID, sender, int(t * 1e3), int(t * 1e6)
+            )
             yield header + plain_body + _tag(sender, header + plain_body)
 
     rounds = 1 + 20 * SCALE

@@ -21,7 +21,7 @@ import pytest
 from structlog.testing import capture_logs
 
 from swarmd.comms import OPERATOR, Command, CommandKind, StateMessage, SwarmCodec
-from swarmd.comms.codec import TAG_LEN, derive_sender_key
+from swarmd.comms.codec import TAG_LEN, VERSION, derive_sender_key
 from swarmd.comms.link import SwarmLink
 from swarmd.comms.udp import UdpTransport
 from swarmd.runtime.clock import MonotonicClock
@@ -175,7 +175,7 @@ async def test_operator_commands_need_the_swarm_key(daemon: Daemon) -> None:
     assert await daemon.deliver(sent) == {"replay": 1}
     assert [c.command_id for c in daemon.commands] == [2, 3]
     # a drone holding the swarm key cannot command its neighbours
-    header = struct.pack("<BBHBIq", 1, 2, SWARM_ID, 2, 1, round(clock.now() * 1e6))
+    header = struct.pack("<BBHBIq", VERSION, 2, SWARM_ID, 2, 1, round(clock.now() * 1e6))
     body = struct.pack("<IBBfB", 9, 0xFF, int(CommandKind.LAND), 0.0, 0)
     assert await daemon.deliver(signed(2, header + body)) == {"sender": 1}
     assert [c.command_id for c in daemon.commands] == [2, 3]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import hmac
 import math
 import struct
@@ -35,7 +36,7 @@ from swarmd.comms import (
     state_message_size,
 )
 from swarmd.comms.clock_offset import MinOffsetEstimator
-from swarmd.comms.codec import ACK_LEN, COMMAND_LEN, START_LEN, TAG_LEN
+from swarmd.comms.codec import ACK_LEN, COMMAND_LEN, HEADER_LEN, START_LEN, TAG_LEN, VERSION
 
 KEY = b"correct horse battery staple"
 
@@ -55,6 +56,7 @@ def state(t: float = 10.0, n_det: int = 0, n: int = 4, sender: int = 0) -> State
         detections={k: np.array([0.5 * k, -1.0 + 0.001 * k, 0.25]) for k in peers},
         phase="formation",
         plan_version=42,
+        frame_offset_ned=np.array([-1.5, 1.5, -0.25]),
     )
 
 
@@ -62,7 +64,7 @@ def test_state_round_trip_within_stated_resolution() -> None:
     tx, rx = codec(0), codec(1)
     sent = state(n_det=3)
     data = tx.encode(sent)
-    assert len(data) == state_message_size(3) == 81
+    assert len(data) == state_message_size(3) == 93
     got = rx.decode(data, now=100.0)
     assert isinstance(got, StateMessage)
     assert (got.sender, got.seq, got.t) == (0, 1, 10.0)
@@ -70,6 +72,8 @@ def test_state_round_trip_within_stated_resolution() -> None:
     np.testing.assert_allclose(got.vel_ned, [1.234, -0.5, 0.013], atol=1e-12)  # 1 mm/s
     assert got.yaw_rad == pytest.approx(2.0, abs=0.5e-4)
     assert got.phase == "formation" and got.plan_version == 42 and got.vio_ok
+    assert got.frame_offset_ned is not None
+    np.testing.assert_allclose(got.frame_offset_ned, [-1.5, 1.5, -0.25], atol=1e-6)  # float32
     assert sorted(got.detections) == [1, 2, 3]
     for k, p in sent.detections.items():
         np.testing.assert_allclose(got.detections[k], p, atol=0.5e-3)  # 1 mm
@@ -84,6 +88,19 @@ def test_yaw_is_wrapped_and_flags_carried() -> None:
     assert isinstance(got, StateMessage)
     assert got.yaw_rad == pytest.approx(-math.pi / 2, abs=1e-4)
     assert got.vio_ok is False and got.detections == {} and got.phase == "idle"
+    assert got.frame_offset_ned is None  # not initialized: no common frame to share yet
+
+
+def test_a_non_finite_frame_offset_is_refused_both_ways() -> None:
+    tx, rx = codec(0), codec(1)
+    bad = dataclasses.replace(state(), frame_offset_ned=np.array([0.0, np.nan, 0.0]))
+    with pytest.raises(BadFormatError, match="frame_offset_ned"):
+        tx.encode(bad)
+    # a sender that writes NaN into the field anyway (same key, flag set) is refused on decode
+    body = bytearray(tx.encode(state())[:-TAG_LEN])
+    struct.pack_into("<f", body, HEADER_LEN + 26, math.nan)  # frame_offset_ned[0]
+    with pytest.raises(BadFormatError, match="non-finite frame offset"):
+        rx.decode(_forge(0, bytes(body)), now=100.0)
 
 
 def test_command_and_ack_round_trip() -> None:
@@ -123,7 +140,7 @@ def test_command_and_ack_round_trip() -> None:
     assert isinstance(unknown, Ack) and math.isnan(unknown.battery_v)
 
 
-@pytest.mark.parametrize(("n", "size"), [(4, 81), (8, 109), (16, 165), (24, 221)])
+@pytest.mark.parametrize(("n", "size"), [(4, 93), (8, 121), (16, 177), (22, 219)])
 def test_full_swarm_state_fits_the_uwb_payload(n: int, size: int) -> None:
     tx, rx = codec(0, n), codec(n - 1, n)
     data = tx.encode(state(n_det=n - 1, n=n))
@@ -133,12 +150,12 @@ def test_full_swarm_state_fits_the_uwb_payload(n: int, size: int) -> None:
 
 
 def test_a_message_above_the_payload_is_refused() -> None:
-    tx = codec(0, 25)
+    tx = codec(0, 23)
     with pytest.raises(OversizedError):
-        tx.encode(state(n_det=24, n=25))
+        tx.encode(state(n_det=22, n=23))
     with pytest.raises(OversizedError):
         codec(1).decode(bytes(225), now=0.0)
-    assert tx.encode(state(n_det=23, n=25))  # 221 B still fits
+    assert tx.encode(state(n_det=21, n=23))  # 219 B still fits
 
 
 def test_per_sender_keys_and_swarm_ids_are_distinct() -> None:
@@ -171,7 +188,7 @@ def test_header_checks_before_the_tag() -> None:
     rx = codec(0)
     good = codec(1).encode(state())
     with pytest.raises(UnsupportedVersionError):
-        rx.decode(b"\x02" + good[1:], now=10.0)
+        rx.decode(bytes([VERSION - 1]) + good[1:], now=10.0)  # an older daemon's message
     with pytest.raises(ForeignSwarmError):
         SwarmCodec(key=KEY, swarm_id=8, self_index=0, n_drones=4).decode(good, now=10.0)
     with pytest.raises(OwnMessageError):
@@ -180,7 +197,7 @@ def test_header_checks_before_the_tag() -> None:
     with pytest.raises(UnknownSenderError):
         rx.decode(big.encode(state(sender=9)), now=10.0)
     with pytest.raises(BadFormatError):
-        rx.decode(good[:-1], now=10.0)  # not 60 + 7k bytes
+        rx.decode(good[:-1], now=10.0)  # not 72 + 7k bytes
     assert dict(rx.rejections) == {"version": 1, "sender": 1, "format": 1}
 
 
@@ -191,19 +208,19 @@ def _forge(sender: int, body: bytes) -> bytes:
 
 def test_authentic_but_invalid_contents_are_refused() -> None:
     rx = codec(0)
-    header = struct.pack("<BBHBIq", 1, 2, 7, 1, 1, 0)  # a command from drone 1
+    header = struct.pack("<BBHBIq", VERSION, 2, 7, 1, 1, 0)  # a command from drone 1
     cmd = _forge(1, header + struct.pack("<IBBfB", 1, ALL_DRONES, int(CommandKind.LAND), 0.0, 0))
     with pytest.raises(UnknownSenderError):
         rx.decode(cmd, now=0.0)
-    header = struct.pack("<BBHBIq", 1, 1, 7, 1, 2, 0)
-    fixed = struct.pack("<3f3hhBBIB", 0, 0, 0, 0, 0, 0, 0, 99, 0, 0, 0)  # phase code 99
+    header = struct.pack("<BBHBIq", VERSION, 1, 7, 1, 2, 0)
+    fixed = struct.pack("<3f3hhBBI3fB", 0, 0, 0, 0, 0, 0, 0, 99, 0, 0, 0, 0, 0, 0)  # phase code 99
     with pytest.raises(BadFormatError):
         rx.decode(_forge(1, header + fixed), now=0.0)
-    fixed = struct.pack("<3f3hhBBIB", 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 2)
+    fixed = struct.pack("<3f3hhBBI3fB", 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 2)
     dup = struct.pack("<B3hB3h", 2, 0, 0, 0, 2, 1, 1, 1)  # drone 2 detected twice
     with pytest.raises(BadFormatError):
         rx.decode(_forge(1, header + fixed + dup), now=0.0)
-    nan = struct.pack("<3f3hhBBIB", math.nan, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+    nan = struct.pack("<3f3hhBBI3fB", math.nan, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0)
     with pytest.raises(BadFormatError):
         rx.decode(_forge(1, header + nan), now=0.0)
 

@@ -1,15 +1,16 @@
 """``SwarmCodec``: the authenticated, versioned binary wire format of swarm messages.
 
-Wire layout (little-endian, ``struct``), version 1::
+Wire layout (little-endian, ``struct``), version 2::
 
     header   17 B   u8 version | u8 kind | u16 swarm_id | u8 sender | u32 seq | i64 t_us
     body      *     kind-specific, below
     tag      16 B   HMAC-SHA256(K_sender, header | body) truncated to 128 bits
 
-    state    27 B + 7 B per detection
+    state    39 B + 7 B per detection
              3 x f32 pos_ned m | 3 x i16 vel_ned mm/s | i16 yaw 1e-4 rad | u8 phase
-             | u8 flags (bit 0 vio_ok, bits 4-7 vio_reset_count mod 16)
-             | u32 plan_version | u8 n_det | n_det x (u8 peer | 3 x i16 p_ned mm)
+             | u8 flags (bit 0 vio_ok, bit 1 frame offset present, bits 4-7 vio_reset_count
+             mod 16) | u32 plan_version | 3 x f32 frame_offset_ned m (zero when absent)
+             | u8 n_det | n_det x (u8 peer | 3 x i16 p_ned mm)
     command  11 B + 6 B per start position
              u32 command_id | u8 target | u8 kind | f32 speed_mps | u8 n_starts
              | n_starts x 3 x i16 start_ned cm (formation start: every drone's position)
@@ -23,9 +24,9 @@ neighbours a few metres away; the 1 mm quantisation is far below the ~5 cm detec
 Values outside these ranges, or NaN, are refused on encode, never clipped.
 
 Byte budget against the LinkTrack user-data limit (``max_payload``, default 224 B, the low end of
-Nooploop's 224-250 B per frame): a state message is ``60 + 7 (N - 1)`` bytes when the sender sees
-all ``N - 1`` neighbours: 4 drones 81 B, 8 drones 109 B, 16 drones 165 B; up to 24 drones fit
-(221 B). A command is 44 B (a formation start with the positions of 16 drones 140 B), an ack
+Nooploop's 224-250 B per frame): a state message is ``72 + 7 (N - 1)`` bytes when the sender sees
+all ``N - 1`` neighbours: 4 drones 93 B, 8 drones 121 B, 16 drones 177 B; up to 22 drones fit
+(219 B). A command is 44 B (a formation start with the positions of 16 drones 140 B), an ack
 51 B.
 
 Authentication: a key per sender, derived HKDF-style (RFC 5869, with ``hmac``) from the swarm key,
@@ -87,7 +88,7 @@ from swarmd.comms.messages import (
 )
 from swarmd.frames import wrap_pi
 
-VERSION = 1
+VERSION = 2
 TAG_LEN = 16
 DEFAULT_MAX_PAYLOAD = 224
 
@@ -96,7 +97,7 @@ KIND_COMMAND = 2
 KIND_ACK = 3
 
 _HEADER = struct.Struct("<BBHBIq")
-_STATE = struct.Struct("<BBHBIq3f3hhBBIB")  # header + fixed state body, packed in one call
+_STATE = struct.Struct("<BBHBIq3f3hhBBI3fB")  # header + fixed state body, packed in one call
 _COMMAND = struct.Struct("<BBHBIqIBBfB")
 _ACK = struct.Struct("<BBHBIqIBBBBHBBhhh")
 _START = struct.Struct("<hhh")
@@ -115,7 +116,8 @@ _YAW_SCALE = 10000.0
 _I16 = 32767
 _U32 = 0xFFFFFFFF
 _FLAG_VIO_OK = 0x01
-_FLAGS_KNOWN = 0xF1
+_FLAG_FRAME = 0x02
+_FLAGS_KNOWN = 0xF3
 _RESET_SHIFT = 4
 _BATTERY_UNKNOWN = 0xFFFF
 _CM = 100.0
@@ -292,13 +294,16 @@ class SwarmCodec:
             raise BadFormatError(f"plan version {m.plan_version} outside 0..2^32-1")
         dets = m.detections
         n_det = len(dets)
+        flags = (_FLAG_VIO_OK if m.vio_ok else 0) | (m.vio_reset_count & 0xF) << _RESET_SHIFT
+        fx = fy = fz = 0.0
+        if m.frame_offset_ned is not None:
+            fx, fy, fz = _finite3(m.frame_offset_ned, "frame_offset_ned")
+            flags |= _FLAG_FRAME
         if n_det >= self.n_drones:
             raise BadFormatError(f"{n_det} detections in a swarm of {self.n_drones}")
         head = _STATE.pack(
             VERSION, KIND_STATE, self.swarm_id, self.self_index, seq, t_us,
-            px, py, pz, vx, vy, vz, yaw, phase,
-            (_FLAG_VIO_OK if m.vio_ok else 0) | (m.vio_reset_count & 0xF) << _RESET_SHIFT,
-            m.plan_version, n_det,
+            px, py, pz, vx, vy, vz, yaw, phase, flags, m.plan_version, fx, fy, fz, n_det,
         )  # fmt: skip
         if not n_det:
             return head
@@ -421,7 +426,7 @@ class SwarmCodec:
         if sender == OPERATOR:
             raise UnknownSenderError("state message from the operator")
         f = _STATE.unpack_from(data)
-        phase, flags, plan_version, n_det = f[13], f[14], f[15], f[16]
+        phase, flags, plan_version, n_det = f[13], f[14], f[15], f[19]
         if n != state_message_size(n_det):
             raise BadFormatError(f"{n} B state message declares {n_det} detections")
         if phase >= len(PHASES) or flags & ~_FLAGS_KNOWN:
@@ -431,6 +436,11 @@ class SwarmCodec:
             raise BadFormatError("state message with a non-finite position")
         pos = np.array((px, py, pz), dtype=np.float64)
         vel = np.array((f[9] / _MM, f[10] / _MM, f[11] / _MM), dtype=np.float64)
+        frame: Vec3 | None = None
+        if flags & _FLAG_FRAME:
+            if not all(math.isfinite(v) for v in f[16:19]):
+                raise BadFormatError("state message with a non-finite frame offset")
+            frame = np.array(f[16:19], dtype=np.float64)
         detections: Mapping[int, Vec3] = {}
         if n_det:
             start = _STATE.size
@@ -449,6 +459,7 @@ class SwarmCodec:
             yaw_rad=f[12] / _YAW_SCALE,
             vio_ok=bool(flags & _FLAG_VIO_OK),
             vio_reset_count=flags >> _RESET_SHIFT,
+            frame_offset_ned=frame,
             detections=detections,
             phase=PHASES[phase],
             plan_version=plan_version,

@@ -34,15 +34,12 @@ def unicast_port(cfg: SwarmConfig, index: int) -> int:
 def make_codec(cfg: SwarmConfig, self_index: int, key: bytes) -> SwarmCodec:
     """The codec for ``self_index`` with the configured payload limit and replay parameters."""
     c = cfg.comms
-    max_payload = c.max_payload_bytes
-    if c.transport == "uwb":
-        max_payload = min(max_payload, cfg.uwb.max_tx_bytes)
     return SwarmCodec(
         key=key,
         swarm_id=cfg.swarm.id,
         self_index=self_index,
         n_drones=cfg.n_drones,
-        max_payload=max_payload,
+        max_payload=cfg.link_payload_bytes,
         replay_window_s=c.replay_window_s,
         resync_after_s=c.resync_after_s,
         offset_window_s=c.offset_window_s,

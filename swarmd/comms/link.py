@@ -119,8 +119,10 @@ class SwarmLink:
         *,
         phase: str,
         plan_version: int,
+        frame_offset_ned: NDArray[np.float64] | None = None,
     ) -> StateMessage:
-        """Our state message from the latest VIO sample and the current detections.
+        """Our state message from the latest VIO sample, the current detections and our common-
+        frame offset (``None`` before the initialization).
 
         ``vio_ok`` is VIO status OK or DEGRADED. A detection the wire cannot carry (a component
         beyond +-32.767 m, non-finite, or of a drone outside the swarm) is left out, counted in
@@ -149,6 +151,7 @@ class SwarmLink:
             phase=phase,
             plan_version=plan_version,
             vio_reset_count=vio.reset_count,
+            frame_offset_ned=frame_offset_ned,
         )
 
     async def broadcast(
@@ -216,6 +219,7 @@ class SwarmLink:
             plan_version=m.plan_version,
             vio_ok=m.vio_ok,
             vio_reset_count=m.vio_reset_count,
+            frame_offset_ned=m.frame_offset_ned,
         )
         self.peers[m.sender] = report
         self._heard[m.sender] = t_recv

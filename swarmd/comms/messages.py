@@ -78,6 +78,8 @@ class StateMessage:
     entry ``k == i`` as ``p_ji``. ``vio_ok`` is the sender's VIO health (status OK or DEGRADED);
     ``vio_reset_count`` its VIO origin-reset counter, sent modulo 16: a change between two
     messages tells the receivers that the sender's positions moved to a new origin.
+    ``frame_offset_ned`` maps the sender's local NED frame onto the swarm's common frame
+    (``pos_common = pos_ned + frame_offset_ned``); ``None`` until the sender has initialized.
     """
 
     t: float
@@ -89,6 +91,7 @@ class StateMessage:
     phase: str = "idle"
     plan_version: int = 0
     vio_reset_count: int = 0
+    frame_offset_ned: Vec3 | None = None
     sender: int | None = None
     seq: int | None = None
 

@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 from pydantic import Field, model_validator
 
+from swarmd.comms.codec import state_message_size
 from swarmd.comms.config import CommsConfig
 from swarmd.config.base import Section
 from swarmd.control.config import ControlConfig, FormationConfig, SafetyConfig
@@ -104,6 +105,14 @@ class SwarmConfig(Section):
     def n_drones(self) -> int:
         return len(self.drones)
 
+    @property
+    def link_payload_bytes(self) -> int:
+        """The largest swarm message: ``comms.max_payload_bytes``, capped by the LinkTrack's
+        ``uwb.max_tx_bytes`` when the link runs over UWB."""
+        if self.comms.transport == "uwb":
+            return min(self.comms.max_payload_bytes, self.uwb.max_tx_bytes)
+        return self.comms.max_payload_bytes
+
     def drone(self, index: int) -> DroneConfig:
         """The drone with swarm index ``index`` (raises ``KeyError`` naming the valid range)."""
         if not 0 <= index < len(self.drones):
@@ -125,6 +134,12 @@ class SwarmConfig(Section):
                 errors.append(f"drones: duplicate {attr} {', '.join(dup)}")
         if self.vio.backend == "sitl" and self.comms.transport != "udp":
             errors.append("vio.backend 'sitl' needs comms.transport 'udp' (the radio on loopback)")
+        full = state_message_size(len(self.drones) - 1)
+        if full > self.link_payload_bytes:
+            errors.append(
+                f"drones: {len(self.drones)} drones need {full} B state messages (seeing every "
+                f"neighbour), beyond the {self.link_payload_bytes} B link payload"
+            )
         errors += _formation_errors(self)
         if errors:
             raise ValueError("; ".join(errors))

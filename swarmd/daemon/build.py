@@ -262,11 +262,15 @@ def build_drone(
             detections = [at_message_time(d, vio, now) for d in frame.detections.values()]
         phase = state.phase.value()
         plan = state.plan.value()
+        offset = state.frame.value()
         return link.state_from(
             vio,
             detections,
             phase=phase.phase if phase is not None else "idle",
             plan_version=plan.version if plan is not None else 0,
+            frame_offset_ned=None
+            if offset is None or offset.source == "config"
+            else offset.offset_ned,
         )
 
     async def link_tx(ctx: TaskContext) -> None:

@@ -79,6 +79,7 @@ class EstimatorTask:
         self._frame_corr = np.zeros(3)  # the consensus correction on top (see _frame_consensus)
         self._t_last: float | None = None
         self._vision_t = dict.fromkeys(state.neighbours, -np.inf)  # last detection either way
+        self._peer_reset_t = dict.fromkeys(state.neighbours, -np.inf)
         self.last_input: EstimatorInput | None = None
         self.on_input: Callable[[EstimatorInput], None] | None = None  # e.g. the flight recorder
 
@@ -120,6 +121,7 @@ class EstimatorTask:
                 if (reset or recovered) and self.estimator.initialized:
                     log.warning("estimator.peer_vio_reset", peer=j, reset_count=rep.vio_reset_count)
                     self.estimator.reset_vio_offset(j)
+                    self._peer_reset_t[j] = now
                 self._peer_resets[j] = rep.vio_reset_count
                 self._peer_vio_ok[j] = rep.vio_ok
                 p_ji = rep.detections.get(self.i)
@@ -192,38 +194,53 @@ class EstimatorTask:
         log.info("estimator.initialized", offset_ned=[round(float(v), 3) for v in offset])
         self._window.clear()
 
-    def _frame_consensus(self, now: float, dt: float, blocks: Sequence[frozenset[str]]) -> None:
+    def _frame_consensus(
+        self, inp: EstimatorInput, dt: float, blocks: Sequence[frozenset[str]]
+    ) -> None:
         """Keep the drones' common frames together as their VIO drifts apart.
 
-        Each drone's common-frame position is ``vio_i + offset_i``; VIO drift moves it away from
-        where the others have it, and the position feedback then bends the formation. With
-        ``d_ij = drift_i - drift_j`` from the estimator (:meth:`~swarmd.estimation.
-        RelativeEstimator.vio_drift`, over the ``m`` neighbours it knows), the correction
+        Drone i's common-frame position is ``F_i = vio_i + offset_i``; VIO drift moves it away
+        from where the others have it, and the position feedback then bends the formation.
+        Each neighbour j broadcasts its offset, so i can compare the frames' disagreement with
+        the fused relative estimate (vision and UWB, not VIO):
 
-            corr_i = -sum_j d_ij / (m + 1)      gives      drift_i + corr_i = mean drift,
+            e_ij = (F_j - F_i) - x_ij = drift_j - drift_i (in common-frame terms),
 
-        the same for every drone, with no extra message: the swarm then drifts only as a whole.
-        Only neighbours a camera saw (either way) within ``CONSENSUS_VISION_S`` count: without
-        vision ``d_ij`` measures the blind estimate's own error, not drift; with none the
-        correction holds. It is applied through a first-order lag (``frame_consensus_tau_s``) and
-        a rate limit.
+        and moves its frame by a consensus step over the ``m`` neighbours it knows,
+
+            d offset_i / dt = sum_j e_ij / ((m + 1) tau)         (tau = frame_consensus_tau_s),
+
+        which drives every pair's e_ij to zero over any connected observation graph (a GAP
+        cycle: each drone knows its target and its observer), so the swarm drifts only as a
+        whole. Only neighbours a camera saw (either way) within ``CONSENSUS_VISION_S`` count:
+        without vision x_ij follows VIO and e_ij measures nothing. A neighbour is skipped for
+        that long after a VIO reset (its first messages may pair the new origin with the old
+        offset). The step is rate-limited to ``frame_consensus_max_mps``.
         """
         cfg = self.cfg.estimator
         if cfg.frame_consensus_tau_s <= 0.0 or self._frame_base is None or dt <= 0.0:
             return
+        now = inp.t
         for j in self.state.neighbours:
             if blocks[j] & _VISION_BLOCKS:  # this frame's blocks of row j
                 self._vision_t[j] = now
-        d = self.estimator.vio_drift()
-        known = [
-            j
-            for j in self.state.neighbours
-            if now - self._vision_t[j] <= CONSENSUS_VISION_S and np.isfinite(d[j]).all()
-        ]
-        if not known:
+        x = self.estimator.estimate()
+        own = np.asarray(inp.own_vio[0], dtype=np.float64) + self._frame_base + self._frame_corr
+        errors = []
+        for j, (vio_j, _) in inp.peer_vio.items():
+            snap = self.state.peers[j].latest
+            offset_j = None if snap is None else snap.value.frame_offset_ned
+            if (
+                offset_j is None
+                or now - self._vision_t[j] > CONSENSUS_VISION_S
+                or now - self._peer_reset_t[j] <= CONSENSUS_VISION_S
+                or not np.isfinite(x[j]).all()
+            ):
+                continue
+            errors.append(np.asarray(vio_j, dtype=np.float64) + offset_j - own - x[j])
+        if not errors:
             return
-        target = -d[known].sum(axis=0) / (len(known) + 1)
-        step = (target - self._frame_corr) * min(1.0, dt / cfg.frame_consensus_tau_s)
+        step = np.sum(errors, axis=0) * (dt / ((len(errors) + 1) * cfg.frame_consensus_tau_s))
         limit = cfg.frame_consensus_max_mps * dt
         norm = float(np.linalg.norm(step))
         if norm > limit:
@@ -309,7 +326,7 @@ class EstimatorTask:
             datum = self.estimator.as_datum()
             self.state.estimate.publish(datum, now)
             self._check_innovation(now, x)
-            self._frame_consensus(now, dt, datum.blocks_used)
+            self._frame_consensus(inp, dt, datum.blocks_used)
             return
         phase = self.state.phase.value()
         if phase is None or phase.phase != "initializing":

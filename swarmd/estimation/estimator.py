@@ -138,8 +138,6 @@ class RelativeEstimator:
         self._blocks: list[frozenset[str]] = [frozenset()] * n
         self._last_meas_t = np.full(n, -np.inf)
         self._vio_offset = np.full((n, 3), np.nan)
-        self._vio_drift = np.full((n, 3), np.nan)  # since the anchor, see vio_drift()
-        self._drift_carried = np.zeros((n, 3))  # vio_drift() at earlier re-anchors
         self._anchor_pending = np.zeros(n, dtype=bool)
         self._peer_vel = np.full((n, 3), np.nan)
         self._peer_vel_t = np.full(n, -np.inf)
@@ -192,8 +190,6 @@ class RelativeEstimator:
         self._blocks = [frozenset()] * n
         self._last_meas_t[:] = -np.inf
         self._vio_offset[:] = np.nan
-        self._vio_drift[:] = np.nan
-        self._drift_carried[:] = 0.0
         self._anchor_pending[:] = False
         self._path_m[:] = 0.0
         self._path_at_anchor_m[:] = 0.0
@@ -226,8 +222,6 @@ class RelativeEstimator:
             self._solve_init(rows, blocks)
         for j in rows:
             self._anchor_from_window(j, frames)
-        anchored = np.isfinite(self._vio_offset[:, 0])
-        self._vio_drift[anchored] = 0.0  # the anchor is where VIO and the estimate agree
         for j in self._neighbours:
             flt = self._filters[j]
             flt.reset()
@@ -343,26 +337,8 @@ class RelativeEstimator:
             self._blocks[j] = frozenset(names_j)
             if names_j & MEASUREMENT_BLOCKS:
                 self._last_meas_t[j] = frame.t
-            if frame.own_pos is not None and j in frame.peer_pos:
-                vio_rel = frame.peer_pos[j] - frame.own_pos
-                self._vio_drift[j] = self._x[j] - vio_rel - self._vio_offset[j]  # NaN: unanchored
         self._t_prev = frame.t
         return self.estimate()
-
-    def vio_drift(self) -> NDArray[np.float64]:
-        """``(N, 3)``, local NED: how far each neighbour's VIO has drifted from this drone's since
-        the initialization, as the fused estimate sees it,
-
-            d_ij = x_ij - (vio_j - vio_i) - c_j  =  drift_i - drift_j,
-
-        summed over re-anchors (a reset's jump itself is not drift: both drones' frames absorb
-        it). NaN where j has no anchored VIO; row ``self_index`` is zero. Where vision and UWB
-        see j this is the VIO disagreement they correct; without them the estimate follows VIO
-        and it stays put. (Used for the common-frame consensus, see the estimator task.)
-        """
-        out = self._vio_drift + self._drift_carried
-        out[self.self_index] = 0.0
-        return out
 
     def reset_vio_offset(self, j: int) -> None:
         """Re-anchor neighbour j's VIO offset on the next frame carrying both VIO positions.
@@ -375,9 +351,6 @@ class RelativeEstimator:
             raise ValueError(f"drone {j} outside a swarm of {self.n_drones}")
         targets = self._neighbours if j == self.self_index else [j]
         for k in targets:
-            if np.isfinite(self._vio_drift[k, 0]):
-                self._drift_carried[k] += self._vio_drift[k]
-            self._vio_drift[k] = np.nan
             self._anchor_pending[k] = True
             self._vio_offset[k] = np.nan
         _log.info("estimator_vio_reanchor", self_index=self.self_index, peers=targets)

@@ -85,7 +85,8 @@ class PeerReport:
     ``t`` is the sender's measurement time mapped onto *this* daemon's clock (clock-offset
     corrected); ``pos_ned``/``vel_ned`` are in the *sender's* own VIO frame; ``detections`` maps
     the drones the sender sees to ``p_peer,k`` in the sender's local NED frame (so the entry for
-    this drone is ``p_ji``).
+    this drone is ``p_ji``); ``frame_offset_ned`` is the sender's local -> common frame offset
+    (``None`` before it initialized).
     """
 
     t: float
@@ -100,6 +101,7 @@ class PeerReport:
     plan_version: int = 0
     vio_ok: bool = True
     vio_reset_count: int = 0  # the sender's VIO origin changes (mod 16)
+    frame_offset_ned: Vec3 | None = None
 
 
 @dataclass(frozen=True, slots=True)
