@@ -2,15 +2,21 @@
 
 Each drone holds its slot in its own VIO-anchored frame (the paper's law); without the consensus
 the frames drift apart and the formation bends, although every relative estimate stays good.
-The simulator's VIO drift is raised tenfold so that a short flight shows what a long one would.
+The first test raises the simulator's VIO drift tenfold so that a short flight shows what a long
+one would; the second checks the frames themselves against the truth.
 """
 
 from __future__ import annotations
 
+import asyncio
+from collections.abc import Callable
+
 import pytest
 
+from swarmd.bench.soak import frame_spread_m
 from swarmd.config import SwarmConfig, load_config
-from swarmd.sim.runner import SimOptions, SimReport, run_simulation
+from swarmd.sim.faults import Fault, formation_t0
+from swarmd.sim.runner import SimOptions, SimReport, Simulation, run_simulation
 
 from .conftest import REPO
 
@@ -34,3 +40,48 @@ def test_consensus_keeps_the_shape_when_vio_drifts() -> None:
     assert a_with < 3.0
     # the relative estimates are good either way: the consensus fixes the frames, not them
     assert with_consensus.metrics["rmse_x"] < 0.06 and without.metrics["rmse_x"] < 0.06
+
+
+class SpreadProbe:
+    """Samples :func:`frame_spread_m` (truth-based) once a second during the formation."""
+
+    def __init__(self) -> None:
+        self.samples: list[tuple[float, float]] = []  # (s since formation start, spread m)
+
+    def prepare(self, sim: Simulation) -> None:
+        return None
+
+    def hook(self, sim: Simulation) -> Callable[[float], None]:
+        def step(now: float) -> None:
+            t0 = formation_t0(sim)
+            if t0 is None or (self.samples and now - t0 - self.samples[-1][0] < 1.0):
+                return
+            spread = frame_spread_m(sim)
+            if spread is not None:
+                self.samples.append((now - t0, spread))
+
+        return step
+
+
+@pytest.mark.slow
+def test_the_frames_agree_as_well_as_the_estimates_through_vio_jumps() -> None:
+    """Each drone's frame comes from its own initialization and absorbs its own VIO resets: the
+    small errors of both stay in the frame unless the consensus compares the frames themselves.
+    Four 0.5 m VIO jumps (one per drone) during a 60 s hold: the frames stay within a few cm
+    of one translate of the world, the relative-estimate accuracy, and the shape holds."""
+    cfg = load_config(REPO / "configs" / "circle4.toml")
+    probe = SpreadProbe()
+    jumps = tuple(
+        Fault("vio_jump", (k,), at_s=10.0 + 12.0 * k, for_s=1.0, magnitude=0.5) for k in range(4)
+    )
+    sim = Simulation(cfg, SimOptions(hold_s=60.0, seed=3, faults=(*jumps, probe)))
+    report = asyncio.run(sim.run())
+    assert report.completed and report.faults == []
+    late = [s for t, s in probe.samples if t >= 30.0]
+    angle = report.metrics["angle_error_deg_mean"]
+    print(
+        f"frame spread after 30 s: max {max(late):.3f} m ({len(late)} samples); angle {angle:.2f}"
+    )
+    assert len(late) >= 20
+    assert max(late) < 0.04  # (comparing drift estimates instead of the frames: 0.12 m)
+    assert angle < 0.6
