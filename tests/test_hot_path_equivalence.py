@@ -9,10 +9,18 @@ import pytest
 
 from swarmd.estimation.range_filter import polyfit_value_at
 from swarmd.estimation.residuals import BlockStack, _Evaluator
+from swarmd.servo.protocol2 import _HEADER_CRC, HEADER, crc16
+from swarmd.sim.vehicle import (
+    TrajectorySetpoint,
+    VehicleModel,
+    VehicleParams,
+    _limit_acceleration,
+)
 from swarmd.vision.camera import CameraModel
 from swarmd.vision.chain import Attitude
 from swarmd.vision.detect import _argmin, _nanmax, _nanmin
-from swarmd.vision.markers import NORMALS_FRD, R_FRD_MK, drone_marker_corners_frd
+from swarmd.vision.geometric import _shortest_side_sq
+from swarmd.vision.markers import NEXT_CORNER, NORMALS_FRD, R_FRD_MK, drone_marker_corners_frd
 from swarmd.vision.scene import CameraPose, DronePose, VisibleMarker, facing_markers, occluded
 
 # camera optical axis (z) along body forward, x right, y down
@@ -187,3 +195,65 @@ def test_batched_facing_markers_match_the_drone_by_drone_test() -> None:
             assert a.cos_view == pytest.approx(b.cos_view, rel=1e-12)
         found += len(ours)
     assert found > 50  # the scenes do put markers in view
+
+
+def _acceleration_reference(model: VehicleModel) -> np.ndarray:
+    """The vehicle's acceleration command in arrays, as it was written before the float form."""
+    s, p, sp = model.state, model.params, model.setpoint
+    v_ref = np.where(np.isfinite(sp.vel_ned), sp.vel_ned, 0.0)
+    pos_err = sp.pos_ned - s.pos_ned
+    v_ref = np.where(np.isfinite(sp.pos_ned), v_ref + p.pos_gain * pos_err, sp.vel_ned)
+    v_ref = v_ref.copy()
+    h = math.hypot(v_ref[0], v_ref[1]) if np.isfinite(v_ref[:2]).all() else 0.0
+    if h > p.max_speed_h_mps:
+        v_ref[:2] *= p.max_speed_h_mps / h
+    if np.isfinite(v_ref[2]):
+        v_ref[2] = min(max(v_ref[2], -p.max_speed_up_mps), p.max_speed_down_mps)
+    a_ff = np.where(np.isfinite(sp.acc_ned), sp.acc_ned, 0.0)
+    acc = np.where(np.isfinite(v_ref), a_ff + (v_ref - s.vel_ned) / p.tau_s, a_ff)
+    return np.asarray(_limit_acceleration(acc, p))
+
+
+def test_vehicle_acceleration_command_in_floats_matches_the_array_form() -> None:
+    rng = np.random.default_rng(17)
+    model = VehicleModel(VehicleParams(max_speed_h_mps=3.0), start_ned=(0.0, 0.0, -2.0))
+    model.set_armed(True)
+    for _ in range(3000):
+        masks = rng.uniform(size=(3, 3)) < 0.3
+        masks[:, 1] = masks[:, 0]  # x and y are controlled in pairs
+        pos, vel, acc = (np.where(m, np.nan, rng.normal(0.0, 4.0, 3)) for m in masks)
+        if not (np.isfinite(pos) | np.isfinite(vel) | np.isfinite(acc)).all():
+            vel = np.where(np.isfinite(pos) | np.isfinite(acc), vel, 0.0)
+        model.command(TrajectorySetpoint(pos, vel, acc, 0.0))
+        model.step(0.005)
+        assert np.array_equal(model.acceleration_command(), _acceleration_reference(model))
+
+
+def test_shortest_marker_side_in_floats_matches_the_array_form() -> None:
+    rng = np.random.default_rng(23)
+    for _ in range(2000):
+        corners = rng.uniform(0.0, 800.0, (4, 2))
+        corners[1] = corners[0] + rng.normal(0.0, rng.choice([1e-9, 1.0, 30.0]), 2)
+        e = corners - corners[NEXT_CORNER]
+        assert _shortest_side_sq(corners.tolist()) == float((e * e).sum(axis=1).min())
+
+
+def test_setpoint_validity_on_floats_matches_the_array_form() -> None:
+    rng = np.random.default_rng(29)
+    for _ in range(3000):
+        p, v, a = (np.where(rng.uniform(size=3) < 0.4, np.nan, 1.0) for _ in range(3))
+        some = np.isfinite(p) | np.isfinite(v) | np.isfinite(a)
+        expected = bool(
+            some.all()
+            and np.isfinite(p[0]) == np.isfinite(p[1])
+            and np.isfinite(v[0]) == np.isfinite(v[1])
+            and np.isfinite(a[0]) == np.isfinite(a[1])
+        )
+        assert TrajectorySetpoint(p, v, a).is_valid() == expected
+
+
+def test_frame_crc_continues_from_the_constant_header_state() -> None:
+    rng = np.random.default_rng(31)
+    for n in range(40):
+        rest = bytes(rng.integers(0, 256, n, dtype=np.uint8).tolist())
+        assert crc16(rest, _HEADER_CRC) == crc16(HEADER + rest)

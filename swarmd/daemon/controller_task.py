@@ -48,6 +48,19 @@ class ControllerTask:
         self._hold_phase: str | None = None
         self._done_sent: FormationOrder | None = None
         self._no_weights = np.zeros((self.n, self.n))
+        # the weights of the last GAP plan, recomputed whenever the targets change
+        self._weights_for: tuple[int, ...] | None = None
+        self._weights = self._no_weights
+
+    def _plan_weights(self, targets: tuple[int, ...] | None) -> NDArray[np.float64]:
+        """:func:`observation_weights` for ``targets``, computed once per distinct plan."""
+        if targets is None:
+            return observation_weights(self.n, targets, self.cfg.control.neighbours)
+        if targets != self._weights_for:
+            weights = observation_weights(self.n, targets, self.cfg.control.neighbours)
+            weights.setflags(write=False)
+            self._weights, self._weights_for = weights, tuple(targets)
+        return self._weights
 
     def _static_reference(
         self,
@@ -88,8 +101,15 @@ class ControllerTask:
             if self.cfg.control.neighbours == "gap" and targets is None:
                 weights = self._no_weights
             else:
-                weights = observation_weights(self.n, targets, self.cfg.control.neighbours)
-            ref_rel = order.reference.at(est.t - order.t0) if est is not None else None
+                weights = self._plan_weights(targets)
+            # the reference is a pure function of time: an estimate stamped now (the estimator
+            # propagates to the tick) takes the sample just computed
+            if est is None:
+                ref_rel = None
+            elif est.t == now:
+                ref_rel = ref
+            else:
+                ref_rel = order.reference.at(est.t - order.t0)
             ref_own = order.reference.at(vio.t - order.t0)
             self._hold_phase = None
         else:

@@ -65,6 +65,9 @@ def crc16(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
     return crc
 
 
+_HEADER_CRC = crc16(HEADER)  # every frame starts with HEADER: its CRC state is a constant
+
+
 def stuff(payload: bytes) -> bytes:
     """Insert ``FD`` after every ``FF FF FD`` of ``payload`` (instruction/error + parameters)."""
     if _PATTERN not in payload:
@@ -99,9 +102,9 @@ def _frame(servo_id: int, payload: bytes) -> bytes:
     length = len(body) + 2
     if length > MAX_LENGTH:
         raise ValueError(f"packet too long: LEN {length} > {MAX_LENGTH}")
-    head = HEADER + bytes((servo_id, length & 0xFF, length >> 8)) + body
-    crc = crc16(head)
-    return head + bytes((crc & 0xFF, crc >> 8))
+    rest = bytes((servo_id, length & 0xFF, length >> 8)) + body
+    crc = crc16(rest, _HEADER_CRC)  # = crc16(HEADER + rest)
+    return HEADER + rest + bytes((crc & 0xFF, crc >> 8))
 
 
 def encode_instruction(packet: InstructionPacket) -> bytes:
@@ -191,7 +194,7 @@ class Framer2:
             if len(buf) < total:
                 return None
             crc = buf[total - 2] | (buf[total - 1] << 8)
-            if crc16(memoryview(buf)[: total - 2]) != crc:
+            if crc16(memoryview(buf)[4 : total - 2], _HEADER_CRC) != crc:  # buf starts at HEADER
                 del buf[:1]
                 self.garbage_bytes += 1
                 raise FrameCorruptError(f"CRC mismatch in a {total}-byte protocol 2.0 frame")

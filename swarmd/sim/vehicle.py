@@ -94,14 +94,12 @@ class TrajectorySetpoint:
 
     def is_valid(self) -> bool:
         """PX4 ``PositionControl::_inputValid``: each axis needs some setpoint, x/y in pairs."""
-        p, v, a = self.pos_ned, self.vel_ned, self.acc_ned
-        some = np.isfinite(p) | np.isfinite(v) | np.isfinite(a)
-        return bool(
-            some.all()
-            and np.isfinite(p[0]) == np.isfinite(p[1])
-            and np.isfinite(v[0]) == np.isfinite(v[1])
-            and np.isfinite(a[0]) == np.isfinite(a[1])
-        )
+        fin = [
+            [math.isfinite(x) for x in np.asarray(vec, dtype=np.float64).tolist()]
+            for vec in (self.pos_ned, self.vel_ned, self.acc_ned)
+        ]
+        some = all(fp or fv or fa for fp, fv, fa in zip(*fin, strict=True))
+        return some and all(f[0] == f[1] for f in fin)
 
 
 def hold_setpoint(pos_ned: Vec3, yaw_rad: float) -> TrajectorySetpoint:
@@ -161,17 +159,41 @@ class VehicleModel:
         self._sp = sp
 
     def acceleration_command(self, state: VehicleState | None = None) -> Vec3:
-        """The limited acceleration the controller demands in ``state`` (NED, m/s^2)."""
+        """The limited acceleration the controller demands in ``state`` (NED, m/s^2).
+
+        Per axis ``k``: ``v_ref = v_sp + pos_gain (p_sp - p)`` (``v_sp`` taken as 0 when not
+        controlled; ``v_sp`` alone when ``p_sp`` is not), limited horizontally to
+        ``max_speed_h_mps`` and vertically to ``[-max_speed_up_mps, max_speed_down_mps]``; then
+        ``a = a_ff + (v_ref - v) / tau_s`` (``a_ff`` 0 when not controlled; ``a_ff`` alone where
+        ``v_ref`` is not finite), limited by :func:`_limit_acceleration`. Computed on the three
+        components as floats (the same operations as the array form).
+        """
         s = state or self._state
         p = self.params
         sp = self._sp
-        v_ref = np.where(np.isfinite(sp.vel_ned), sp.vel_ned, 0.0)
-        pos_err = sp.pos_ned - s.pos_ned
-        v_ref = np.where(np.isfinite(sp.pos_ned), v_ref + p.pos_gain * pos_err, sp.vel_ned)
-        v_ref = _limit_velocity(v_ref, p)
-        a_ff = np.where(np.isfinite(sp.acc_ned), sp.acc_ned, 0.0)
-        acc = np.where(np.isfinite(v_ref), a_ff + (v_ref - s.vel_ned) / p.tau_s, a_ff)
-        return _limit_acceleration(acc, p)
+        sp_pos: list[float] = np.asarray(sp.pos_ned, dtype=np.float64).tolist()
+        sp_vel: list[float] = np.asarray(sp.vel_ned, dtype=np.float64).tolist()
+        sp_acc: list[float] = np.asarray(sp.acc_ned, dtype=np.float64).tolist()
+        pos: list[float] = np.asarray(s.pos_ned, dtype=np.float64).tolist()
+        vel: list[float] = np.asarray(s.vel_ned, dtype=np.float64).tolist()
+        v_ref = [
+            ((vs if math.isfinite(vs) else 0.0) + p.pos_gain * (ps - pk))
+            if math.isfinite(ps)
+            else vs
+            for vs, ps, pk in zip(sp_vel, sp_pos, pos, strict=True)
+        ]
+        vx, vy, vz = v_ref
+        h = math.hypot(vx, vy) if math.isfinite(vx) and math.isfinite(vy) else 0.0
+        if h > p.max_speed_h_mps:
+            scale = p.max_speed_h_mps / h
+            vx, vy = vx * scale, vy * scale
+        if math.isfinite(vz):
+            vz = min(max(vz, -p.max_speed_up_mps), p.max_speed_down_mps)
+        acc = []
+        for vr, a, vk in zip((vx, vy, vz), sp_acc, vel, strict=True):
+            a_ff = a if math.isfinite(a) else 0.0
+            acc.append(a_ff + (vr - vk) / p.tau_s if math.isfinite(vr) else a_ff)
+        return _limit_acceleration(np.array(acc), p)
 
     def step(self, dt: float) -> VehicleState:
         """Advance by ``dt`` seconds (semi-implicit Euler) and return the new state."""
@@ -228,16 +250,6 @@ def attitude_from_acceleration(acc_ned: Vec3, yaw_rad: float) -> tuple[float, fl
     pitch = math.atan2(-a_fwd, up)
     roll = math.atan2(a_right * math.cos(pitch), up)
     return roll, pitch
-
-
-def _limit_velocity(v: Vec3, p: VehicleParams) -> Vec3:
-    out = v.copy()
-    h = math.hypot(out[0], out[1]) if np.isfinite(out[:2]).all() else 0.0
-    if h > p.max_speed_h_mps:
-        out[:2] *= p.max_speed_h_mps / h
-    if np.isfinite(out[2]):
-        out[2] = min(max(out[2], -p.max_speed_up_mps), p.max_speed_down_mps)
-    return out
 
 
 def _limit_acceleration(a: Vec3, p: VehicleParams) -> Vec3:

@@ -58,6 +58,8 @@ class CameraModel:
     # derived once in __post_init__ (read-only): the camera matrix and OpenCV's coefficients
     _k: Array = field(init=False, repr=False, compare=False)
     _dist: Array = field(init=False, repr=False, compare=False)
+    _f_xy: Array = field(init=False, repr=False, compare=False)
+    _c_xy: Array = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         values = (self.fx, self.fy, self.cx, self.cy, *self.distortion)
@@ -86,6 +88,10 @@ class CameraModel:
         dist.setflags(write=False)
         object.__setattr__(self, "_k", k)
         object.__setattr__(self, "_dist", dist)
+        for name, pair in (("_f_xy", (self.fx, self.fy)), ("_c_xy", (self.cx, self.cy))):
+            arr = np.array(pair, dtype=np.float64)
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
 
     @classmethod
     def from_config(cls, cfg: CameraConfig) -> CameraModel:
@@ -137,15 +143,15 @@ class CameraModel:
         x, y, z = p[:, 0], p[:, 1], p[:, 2]
         rho = np.hypot(x, y)
         theta = np.arctan2(rho, z)
-        valid = (theta < self.max_angle_rad) & np.isfinite(theta)
+        # arctan2 is finite or NaN, and NaN fails the comparison: no separate finiteness test
+        valid = theta < self.max_angle_rad
         if self.model == "fisheye" and _all(valid, axis=None):  # the common case: no masking needed
-            k = self._dist
+            k1, k2, k3, k4 = self.distortion or (0.0, 0.0, 0.0, 0.0)
             t2 = theta * theta
-            theta_d = theta * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))))
+            theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
             scale = np.divide(theta_d, rho, out=np.ones_like(rho), where=rho > 1e-12)
-            full = np.empty((p.shape[0], 2))
-            full[:, 0] = self.fx * x * scale + self.cx
-            full[:, 1] = self.fy * y * scale + self.cy
+            # u = (fx X) scale + cx, v = (fy Y) scale + cy, both columns at once
+            full: Array = (self._f_xy * p[:, :2]) * scale[:, None] + self._c_xy
             return full, valid
         out = np.full((p.shape[0], 2), np.nan)
         if not _any(valid, axis=None):
@@ -198,9 +204,9 @@ class CameraModel:
         mx = (p[:, 0] - self.cx) / self.fx
         my = (p[:, 1] - self.cy) / self.fy
         if self.model == "fisheye":  # theta_d(theta) increases monotonically over the lens's range
-            k = self.dist_coeffs
+            k1, k2, k3, k4 = self.distortion or (0.0, 0.0, 0.0, 0.0)
             t2 = angle_rad * angle_rad
-            limit = angle_rad * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))))
+            limit = angle_rad * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
             return np.asarray(np.hypot(mx, my) > limit)
         return np.asarray(self.ray_angles(p) > angle_rad)
 

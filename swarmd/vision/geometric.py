@@ -24,6 +24,21 @@ from swarmd.vision.markers import NEXT_CORNER as _NEXT
 from swarmd.vision.markers import drone_marker_corners_frd
 from swarmd.vision.scene import CameraPose, DronePose, facing_markers, occluded_markers
 
+_NEXT_INDEX: tuple[int, ...] = tuple(_NEXT.tolist())
+
+
+def _shortest_side_sq(corners: list[list[float]]) -> float:
+    """Smallest squared side ``min_k |c_k - c_next(k)|^2`` of four finite corners (px^2).
+
+    The sums ``dx^2 + dy^2`` in floats are those of ``ndarray.sum(axis=1)`` over ``(4, 2)``.
+    """
+    sides = []
+    for (x0, y0), k in zip(corners, _NEXT_INDEX, strict=True):
+        x1, y1 = corners[k]
+        dx, dy = x0 - x1, y0 - y1
+        sides.append(dx * dx + dy * dy)
+    return min(sides)
+
 
 class GeometricCamera:
     """Simulated detections from true poses, without an image."""
@@ -74,8 +89,7 @@ class GeometricCamera:
         for vm, is_hidden in zip(facing, hidden, strict=True):
             if is_hidden:
                 continue
-            e = vm.corners_px - vm.corners_px[_NEXT]
-            shortest = math.sqrt(float((e * e).sum(axis=1).min()))
+            shortest = math.sqrt(_shortest_side_sq(vm.corners_px.tolist()))
             if self._rng.random() >= self.detect_probability(shortest):
                 continue
             noisy = vm.corners_px + self._rng.normal(0.0, self.pixel_sigma_px, (4, 2))
