@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import pytest
 
-from swarmd.bench.soak import frame_spread_m
+from swarmd.bench.soak import frame_drift_m, frame_spread_m
 from swarmd.config import SwarmConfig, load_config
 from swarmd.sim.faults import Fault, formation_t0
 from swarmd.sim.runner import SimOptions, SimReport, Simulation, run_simulation
@@ -21,16 +21,17 @@ from swarmd.sim.runner import SimOptions, SimReport, Simulation, run_simulation
 from .conftest import REPO
 
 
-def _fly(tau_s: float) -> SimReport:
+def _fly(consensus: bool) -> SimReport:
     data = load_config(REPO / "configs" / "circle4.toml").model_dump()
     data["sim"]["vio_drift_per_m"] = 0.05
-    data["estimator"]["frame_consensus_tau_s"] = tau_s
+    if not consensus:
+        data["estimator"]["frame_consensus_tau_s"] = 0.0
     return run_simulation(SwarmConfig.model_validate(data), SimOptions(hold_s=40.0, seed=2))
 
 
 @pytest.mark.slow
 def test_consensus_keeps_the_shape_when_vio_drifts() -> None:
-    without, with_consensus = _fly(0.0), _fly(3.0)
+    without, with_consensus = _fly(False), _fly(True)
     for r in (without, with_consensus):
         assert r.completed and r.faults == []
     a_without = without.metrics["angle_error_deg_mean"]
@@ -43,10 +44,13 @@ def test_consensus_keeps_the_shape_when_vio_drifts() -> None:
 
 
 class SpreadProbe:
-    """Samples :func:`frame_spread_m` (truth-based) once a second during the formation."""
+    """Samples :func:`frame_spread_m` and :func:`frame_drift_m` (truth-based) once a second
+    during the formation, and every drone's frame-offset source."""
 
     def __init__(self) -> None:
         self.samples: list[tuple[float, float]] = []  # (s since formation start, spread m)
+        self.drift_m: list[float] = []
+        self.sources: list[set[str]] = []
 
     def prepare(self, sim: Simulation) -> None:
         return None
@@ -56,9 +60,16 @@ class SpreadProbe:
             t0 = formation_t0(sim)
             if t0 is None or (self.samples and now - t0 - self.samples[-1][0] < 1.0):
                 return
-            spread = frame_spread_m(sim)
-            if spread is not None:
+            spread, drift = frame_spread_m(sim), frame_drift_m(sim)
+            if spread is not None and drift is not None:
                 self.samples.append((now - t0, spread))
+                self.drift_m.append(drift)
+            if not self.sources:
+                self.sources = [set() for _ in sim.drones]
+            for seen, d in zip(self.sources, sim.drones, strict=True):
+                frame = d.runtime.state.frame.value()
+                if frame is not None:
+                    seen.add(frame.source)
 
         return step
 
@@ -85,3 +96,22 @@ def test_the_frames_agree_as_well_as_the_estimates_through_vio_jumps() -> None:
     assert len(late) >= 20
     assert max(late) < 0.04  # (comparing drift estimates instead of the frames: 0.12 m)
     assert angle < 0.6
+
+
+@pytest.mark.slow
+def test_the_lowest_drone_holds_the_swarm_frame_on_the_world() -> None:
+    """With perfect VIO nothing may move the frames off the world. The consensus alone lets the
+    swarm's mean frame integrate the estimates' small asymmetries (x_ij + x_ji != 0) and walk
+    away, geofence and all (0.17 m after 3 minutes, 0.75 m after 15, steadily): drone 0 holds its
+    frame, the others converge on it."""
+    data = load_config(REPO / "configs" / "circle4.toml").model_dump()
+    data["sim"]["vio_drift_per_m"] = 0.0
+    cfg = SwarmConfig.model_validate(data)
+    probe = SpreadProbe()
+    report = asyncio.run(Simulation(cfg, SimOptions(hold_s=180.0, seed=1, faults=(probe,))).run())
+    assert report.completed and report.faults == []
+    print(f"frame drift from the world: max {max(probe.drift_m):.3f} m")
+    assert "consensus" not in probe.sources[0]  # the anchor never moves its frame
+    assert all("consensus" in seen for seen in probe.sources[1:])
+    assert max(probe.drift_m) < 0.05
+    assert max(s for _, s in probe.samples) < 0.05

@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 
 from swarmd.config import load_config
 from swarmd.runtime.logging import configure_logging
@@ -115,28 +116,44 @@ class RandomFaults:
             }
             if angle is not None and angle.count > a0[0]:
                 window["angle_error_deg_mean"] = (angle.total_abs - a0[1]) / (angle.count - a0[0])
-            spread = frame_spread_m(sim)
-            if spread is not None:
+            spread, drift = frame_spread_m(sim), frame_drift_m(sim)
+            if spread is not None and drift is not None:
                 window["frame_spread_m"] = spread
+                window["frame_drift_m"] = drift
             self.windows.append(window)
         a_now = (angle.count, angle.total_abs) if angle is not None else (0, 0.0)
         state.update(n0=e.n, q0=e.sum_sq_ne.copy(), a0=a_now, window_t=now)
         self.rss_mb.append((now, _rss_mb()))
 
 
-def frame_spread_m(sim: Simulation) -> float | None:
-    """How far the drones' common frames disagree right now, horizontally, metres: each drone's
-    frame offset is its common-frame position minus its true position, and the spread is the
-    largest distance of one offset from their mean (0 when every frame is the same translate of
-    the world). ``None`` until every drone has a frame and a VIO sample."""
-    offsets = []
+def frame_errors_ne(sim: Simulation) -> NDArray[np.float64] | None:
+    """``(N, 2)``: each drone's common-frame position minus its true position, North/East,
+    metres (truth-based). ``None`` until every drone has a frame and a VIO sample."""
+    errors = []
     for i, drone in enumerate(sim.drones):
         frame, vio = drone.runtime.state.frame.value(), drone.runtime.state.vio.value()
         if frame is None or vio is None:
             return None
-        offsets.append(frame.to_common(vio.pos_ned)[:2] - sim.world.state(i).pos_ned[:2])
-    dev = np.asarray(offsets) - np.mean(offsets, axis=0)
-    return float(np.sqrt((dev * dev).sum(axis=1)).max())
+        errors.append(frame.to_common(vio.pos_ned)[:2] - sim.world.state(i).pos_ned[:2])
+    return np.asarray(errors)
+
+
+def frame_spread_m(sim: Simulation) -> float | None:
+    """How far the drones' common frames disagree right now, horizontally, metres: the largest
+    distance of one drone's :func:`frame_errors_ne` from their mean (0 when every frame is the
+    same translate of the world)."""
+    e = frame_errors_ne(sim)
+    if e is None:
+        return None
+    return float(np.linalg.norm(e - e.mean(axis=0), axis=1).max())
+
+
+def frame_drift_m(sim: Simulation) -> float | None:
+    """How far the swarm's common frame is from the world right now, horizontally, metres: the
+    norm of the mean :func:`frame_errors_ne` (the formation is flown that far from where the
+    configuration puts it; no GPS can correct it, the frame consensus must not add to it)."""
+    e = frame_errors_ne(sim)
+    return None if e is None else float(np.linalg.norm(e.mean(axis=0)))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -211,8 +211,12 @@ class EstimatorTask:
             d offset_i / dt = sum_j e_ij / ((m + 1) tau)         (tau = frame_consensus_tau_s),
 
         which drives every pair's e_ij to zero over any connected observation graph (a GAP
-        cycle: each drone knows its target and its observer), so the swarm drifts only as a
-        whole. Only neighbours a camera saw (either way) within ``CONSENSUS_VISION_S`` count:
+        cycle: each drone knows its target and its observer). One drone holds its frame: the
+        lowest-indexed one that is heard and has a frame (see :meth:`_is_frame_anchor`).
+        Without it the swarm's mean frame would integrate every asymmetry of the estimates
+        (``x_ij + x_ji != 0`` by a few mm) and walk away from the world (measured: 0.75 m in
+        15 minutes); with it the common frame follows the anchor's VIO, drift bounded by the
+        VIO's own. Only neighbours a camera saw (either way) within ``CONSENSUS_VISION_S`` count:
         without vision x_ij follows VIO and e_ij measures nothing. A neighbour is skipped for
         that long after a VIO reset (its first messages may pair the new origin with the old
         offset). The step is rate-limited to ``frame_consensus_max_mps``.
@@ -224,6 +228,8 @@ class EstimatorTask:
         for j in self.state.neighbours:
             if blocks[j] & _VISION_BLOCKS:  # this frame's blocks of row j
                 self._vision_t[j] = now
+        if self._is_frame_anchor(now):
+            return
         x = self.estimator.estimate()
         own = np.asarray(inp.own_vio[0], dtype=np.float64) + self._frame_base + self._frame_corr
         errors = []
@@ -249,6 +255,20 @@ class EstimatorTask:
         self.state.frame.publish(
             FrameOffset(now, "consensus", self._frame_base + self._frame_corr), now
         )
+
+    def _is_frame_anchor(self, now: float) -> bool:
+        """True when no lower-indexed drone is heard (within ``peer_timeout_s``) with a common
+        frame: this drone then holds the swarm's frame. Drone 0 normally; the next one takes over
+        when it falls silent, from a frame already in consensus."""
+        timeout = self.cfg.safety.peer_timeout_s
+        for j in range(self.i):
+            snap = self.state.peers[j].latest
+            if snap is None:
+                continue
+            rep = snap.value
+            if rep.frame_offset_ned is not None and now - rep.t <= timeout:
+                return False
+        return True
 
     def _detection_links(self) -> dict[int, set[int]]:
         """Who-saw-whom over the init window, both ways (own, peers' and relayed detections)."""

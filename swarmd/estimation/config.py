@@ -90,12 +90,12 @@ class EstimatorConfig(Section):
         30.0, gt=0, description="initialization gives up (and reports who was never seen) after, s"
     )
     frame_consensus_tau_s: float = Field(
-        3.0,
+        1.0,
         ge=0,
         description="time constant of the common-frame consensus against VIO drift (0: off), s",
     )
     frame_consensus_max_mps: float = Field(
-        0.05,
+        0.1,
         gt=0,
         description="the consensus moves this drone's common frame at most this fast, m/s",
     )
