@@ -102,8 +102,8 @@ def test_the_frames_agree_as_well_as_the_estimates_through_vio_jumps() -> None:
 def test_the_lowest_drone_holds_the_swarm_frame_on_the_world() -> None:
     """With perfect VIO nothing may move the frames off the world. The consensus alone lets the
     swarm's mean frame integrate the estimates' small asymmetries (x_ij + x_ji != 0) and walk
-    away, geofence and all (0.17 m after 3 minutes, 0.75 m after 15, steadily): drone 0 holds its
-    frame, the others converge on it."""
+    away, geofence and all (here 0.53 m in these 3 minutes, steadily): drone 0 holds its frame,
+    the others converge on it."""
     data = load_config(REPO / "configs" / "circle4.toml").model_dump()
     data["sim"]["vio_drift_per_m"] = 0.0
     cfg = SwarmConfig.model_validate(data)
