@@ -92,7 +92,10 @@ class FrameOffset:
     """Own VIO frame -> common NED frame: ``pos_common = pos_vio + offset_ned``.
 
     Before initialization it comes from the config's nominal ``start_ned`` (source ``config``);
-    the initialization replaces it with ``start_ned[0] - x_i0 - vio_i(t_init)`` (source ``init``).
+    the initialization replaces it with ``start_ned[0] - x_i0 - vio_i(t_init)`` (source ``init``);
+    then an own VIO reset shifts it by the jump (``vio_reset``) and the frame consensus moves it
+    (``consensus``, see :class:`~swarmd.daemon.estimator_task.EstimatorTask`). It is broadcast
+    from ``init`` on.
     """
 
     t: float
