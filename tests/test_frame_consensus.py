@@ -13,7 +13,7 @@ from collections.abc import Callable
 
 import pytest
 
-from swarmd.bench.soak import frame_drift_m, frame_spread_m
+from swarmd.bench.soak import frame_spread_drift_m
 from swarmd.config import SwarmConfig, load_config
 from swarmd.sim.faults import Fault, formation_t0
 from swarmd.sim.runner import SimOptions, SimReport, Simulation, run_simulation
@@ -44,7 +44,7 @@ def test_consensus_keeps_the_shape_when_vio_drifts() -> None:
 
 
 class SpreadProbe:
-    """Samples :func:`frame_spread_m` and :func:`frame_drift_m` (truth-based) once a second
+    """Samples :func:`frame_spread_drift_m` (truth-based) once a second
     during the formation, and every drone's frame-offset source."""
 
     def __init__(self) -> None:
@@ -60,8 +60,9 @@ class SpreadProbe:
             t0 = formation_t0(sim)
             if t0 is None or (self.samples and now - t0 - self.samples[-1][0] < 1.0):
                 return
-            spread, drift = frame_spread_m(sim), frame_drift_m(sim)
-            if spread is not None and drift is not None:
+            frames = frame_spread_drift_m(sim)
+            if frames is not None:
+                spread, drift = frames
                 self.samples.append((now - t0, spread))
                 self.drift_m.append(drift)
             if not self.sources:

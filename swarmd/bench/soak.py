@@ -116,10 +116,9 @@ class RandomFaults:
             }
             if angle is not None and angle.count > a0[0]:
                 window["angle_error_deg_mean"] = (angle.total_abs - a0[1]) / (angle.count - a0[0])
-            spread, drift = frame_spread_m(sim), frame_drift_m(sim)
-            if spread is not None and drift is not None:
-                window["frame_spread_m"] = spread
-                window["frame_drift_m"] = drift
+            frames = frame_spread_drift_m(sim)
+            if frames is not None:
+                window["frame_spread_m"], window["frame_drift_m"] = frames
             self.windows.append(window)
         a_now = (angle.count, angle.total_abs) if angle is not None else (0, 0.0)
         state.update(n0=e.n, q0=e.sum_sq_ne.copy(), a0=a_now, window_t=now)
@@ -138,22 +137,18 @@ def frame_errors_ne(sim: Simulation) -> NDArray[np.float64] | None:
     return np.asarray(errors)
 
 
-def frame_spread_m(sim: Simulation) -> float | None:
-    """How far the drones' common frames disagree right now, horizontally, metres: the largest
-    distance of one drone's :func:`frame_errors_ne` from their mean (0 when every frame is the
-    same translate of the world)."""
+def frame_spread_drift_m(sim: Simulation) -> tuple[float, float] | None:
+    """How far the drones' common frames disagree, and how far their mean is from the world,
+    right now, horizontally, metres (from :func:`frame_errors_ne`). The spread is the largest
+    distance of one drone's error from the mean error (0 when every frame is the same translate
+    of the world); the drift is the mean error's norm (the formation is flown that far from
+    where the configuration puts it: no GPS corrects it, the frame consensus must not add to
+    it). ``None`` until every drone has a frame."""
     e = frame_errors_ne(sim)
     if e is None:
         return None
-    return float(np.linalg.norm(e - e.mean(axis=0), axis=1).max())
-
-
-def frame_drift_m(sim: Simulation) -> float | None:
-    """How far the swarm's common frame is from the world right now, horizontally, metres: the
-    norm of the mean :func:`frame_errors_ne` (the formation is flown that far from where the
-    configuration puts it; no GPS can correct it, the frame consensus must not add to it)."""
-    e = frame_errors_ne(sim)
-    return None if e is None else float(np.linalg.norm(e.mean(axis=0)))
+    mean = e.mean(axis=0)
+    return float(np.linalg.norm(e - mean, axis=1).max()), float(np.linalg.norm(mean))
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

@@ -48,19 +48,16 @@ class ControllerTask:
         self._hold_phase: str | None = None
         self._done_sent: FormationOrder | None = None
         self._no_weights = np.zeros((self.n, self.n))
-        # the weights of the last GAP plan, recomputed whenever the targets change
-        self._weights_for: tuple[int, ...] | None = None
-        self._weights = self._no_weights
+        # observation_weights of the last plan's targets (None: no plan), read-only
+        self._weights: tuple[tuple[int, ...] | None, NDArray[np.float64]] | None = None
 
     def _plan_weights(self, targets: tuple[int, ...] | None) -> NDArray[np.float64]:
         """:func:`observation_weights` for ``targets``, computed once per distinct plan."""
-        if targets is None:
-            return observation_weights(self.n, targets, self.cfg.control.neighbours)
-        if targets != self._weights_for:
+        if self._weights is None or self._weights[0] != targets:
             weights = observation_weights(self.n, targets, self.cfg.control.neighbours)
             weights.setflags(write=False)
-            self._weights, self._weights_for = weights, tuple(targets)
-        return self._weights
+            self._weights = (targets, weights)
+        return self._weights[1]
 
     def _static_reference(
         self,

@@ -215,8 +215,8 @@ class EstimatorTask:
         lowest-indexed one that is heard and has a frame (see :meth:`_is_frame_anchor`).
         Without it the swarm's mean frame would integrate every asymmetry of the estimates
         (``x_ij + x_ji != 0`` by a few mm) and walk away from the world (in the simulator
-        0.5 m in 3 minutes); with it the common frame follows the anchor's VIO, drift bounded by the
-        VIO's own. Only neighbours a camera saw (either way) within ``CONSENSUS_VISION_S`` count:
+        0.5 m in 3 minutes); with it the common frame follows the anchor's VIO, drift bounded
+        by the VIO's own. Only neighbours a camera saw (either way) within ``CONSENSUS_VISION_S`` count:
         without vision x_ij follows VIO and e_ij measures nothing. A neighbour is skipped for
         that long after a VIO reset (its first messages may pair the new origin with the old
         offset). The step is rate-limited to ``frame_consensus_max_mps``.

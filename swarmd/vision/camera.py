@@ -146,25 +146,12 @@ class CameraModel:
         # arctan2 is finite or NaN, and NaN fails the comparison: no separate finiteness test
         valid = theta < self.max_angle_rad
         if self.model == "fisheye" and _all(valid, axis=None):  # the common case: no masking needed
-            k1, k2, k3, k4 = self.distortion or (0.0, 0.0, 0.0, 0.0)
-            t2 = theta * theta
-            theta_d = theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
-            scale = np.divide(theta_d, rho, out=np.ones_like(rho), where=rho > 1e-12)
-            # u = (fx X) scale + cx, v = (fy Y) scale + cy, both columns at once
-            full: Array = (self._f_xy * p[:, :2]) * scale[:, None] + self._c_xy
-            return full, valid
+            return self._fisheye_px(theta, rho, p[:, :2]), valid
         out = np.full((p.shape[0], 2), np.nan)
         if not _any(valid, axis=None):
             return out, valid
         if self.model == "fisheye":
-            k = self._dist
-            t = theta[valid]
-            t2 = t * t
-            theta_d = t * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3]))))
-            r = rho[valid]
-            scale = np.divide(theta_d, r, out=np.ones_like(r), where=r > 1e-12)
-            out[valid, 0] = self.fx * x[valid] * scale + self.cx
-            out[valid, 1] = self.fy * y[valid] * scale + self.cy
+            out[valid] = self._fisheye_px(theta[valid], rho[valid], p[valid, :2])
         else:
             pts = np.ascontiguousarray(p[valid]).reshape(-1, 1, 3)
             img, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), self.K, self.dist_coeffs)
@@ -198,15 +185,26 @@ class CameraModel:
         scale = np.divide(np.sin(theta), theta_d, out=np.ones_like(theta_d), where=theta_d > 1e-12)
         return np.column_stack([mx * scale, my * scale, np.cos(theta)])
 
+    def _theta_d(self, theta: Array) -> Array:
+        """Fisheye distorted angle ``theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``."""
+        k1, k2, k3, k4 = self.distortion or (0.0, 0.0, 0.0, 0.0)
+        t2 = theta * theta
+        return theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+
+    def _fisheye_px(self, theta: Array, rho: Array, xy_cam: Array) -> Array:
+        """Pixels of camera-frame rays off the axis by ``theta``, ``rho = |(x, y)|``:
+        ``u = fx x theta_d / rho + cx``, ``v = fy y theta_d / rho + cy``, both columns at once."""
+        scale = np.divide(self._theta_d(theta), rho, out=np.ones_like(rho), where=rho > 1e-12)
+        px: Array = (self._f_xy * xy_cam) * scale[:, None] + self._c_xy
+        return px
+
     def beyond_angle(self, px: Array, angle_rad: float) -> NDArray[np.bool_]:
         """Which ``(N, 2)`` pixels see rays more than ``angle_rad`` off the optical axis."""
         p = np.asarray(px, dtype=np.float64).reshape(-1, 2)
         mx = (p[:, 0] - self.cx) / self.fx
         my = (p[:, 1] - self.cy) / self.fy
         if self.model == "fisheye":  # theta_d(theta) increases monotonically over the lens's range
-            k1, k2, k3, k4 = self.distortion or (0.0, 0.0, 0.0, 0.0)
-            t2 = angle_rad * angle_rad
-            limit = angle_rad * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+            limit = float(self._theta_d(np.array(angle_rad)))
             return np.asarray(np.hypot(mx, my) > limit)
         return np.asarray(self.ray_angles(p) > angle_rad)
 
