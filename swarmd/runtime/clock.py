@@ -12,7 +12,7 @@ import asyncio
 import heapq
 import itertools
 import time
-from collections.abc import AsyncIterator, Awaitable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Protocol, TypeVar, runtime_checkable
 
 T = TypeVar("T")
@@ -34,6 +34,18 @@ class Clock(Protocol):
         """Suspend the calling task until ``now() >= deadline``."""
         ...
 
+    def call_at(self, deadline: float, callback: Callable[[], object]) -> Timer:
+        """Run ``callback`` on the event loop once ``now() >= deadline`` (unless cancelled)."""
+        ...
+
+
+class Timer(Protocol):
+    """A pending :meth:`Clock.call_at` callback."""
+
+    def cancel(self) -> None:
+        """Do not run the callback (no effect once it has run)."""
+        ...
+
 
 class MonotonicClock:
     """The real clock: ``time.monotonic`` and the event loop's timers."""
@@ -45,7 +57,36 @@ class MonotonicClock:
         await asyncio.sleep(max(0.0, seconds))
 
     async def sleep_until(self, deadline: float) -> None:
-        await asyncio.sleep(max(0.0, deadline - time.monotonic()))
+        await asyncio.sleep(max(0.0, deadline - self.now()))
+
+    def call_at(self, deadline: float, callback: Callable[[], object]) -> Timer:
+        return asyncio.get_running_loop().call_later(max(0.0, deadline - self.now()), callback)
+
+
+class _VirtualTimer:
+    """A callback in :class:`VirtualClock`'s heap, woken like a sleeper's future: it runs from
+    the loop's queue, after the sleepers woken before it (arrival order, as for sleepers)."""
+
+    __slots__ = ("_callback", "_cancelled", "_done")
+
+    def __init__(self, callback: Callable[[], object]) -> None:
+        self._callback = callback
+        self._done = False
+        self._cancelled = False
+
+    def done(self) -> bool:
+        return self._done
+
+    def cancel(self) -> None:
+        self._done = self._cancelled = True
+
+    def set_result(self, _: None) -> None:
+        self._done = True
+        asyncio.get_running_loop().call_soon(self._run)
+
+    def _run(self) -> None:
+        if not self._cancelled:
+            self._callback()
 
 
 class VirtualClock:
@@ -58,7 +99,7 @@ class VirtualClock:
 
     def __init__(self, start: float = 0.0) -> None:
         self._now = float(start)
-        self._heap: list[tuple[float, int, asyncio.Future[None]]] = []
+        self._heap: list[tuple[float, int, asyncio.Future[None] | _VirtualTimer]] = []
         self._seq = itertools.count()
 
     def now(self) -> float:
@@ -75,9 +116,15 @@ class VirtualClock:
         heapq.heappush(self._heap, (deadline, next(self._seq), fut))
         await fut
 
+    def call_at(self, deadline: float, callback: Callable[[], object]) -> Timer:
+        """Run ``callback`` when virtual time reaches ``deadline``, in order with the sleepers."""
+        timer = _VirtualTimer(callback)
+        heapq.heappush(self._heap, (max(deadline, self._now), next(self._seq), timer))
+        return timer
+
     @property
     def pending(self) -> int:
-        """Number of tasks asleep on this clock."""
+        """Number of tasks asleep and timers pending on this clock."""
         return sum(1 for _, _, f in self._heap if not f.done())
 
     async def settle(self) -> None:
@@ -113,24 +160,34 @@ class VirtualClock:
 
 
 async def wait_for(clock: Clock, aw: Awaitable[T], timeout_s: float) -> T:
-    """Await ``aw``, giving up after ``timeout_s`` of ``clock`` time (``TimeoutError``).
+    """Await ``aw`` in the calling task, giving up after ``timeout_s`` of ``clock`` time.
 
-    Unlike ``asyncio.timeout`` (the loop's real clock) this deadline runs on the injected clock,
-    so I/O timeouts behave the same in flight and in virtual time.
+    Like ``asyncio.timeout`` (a timer cancels the task; that cancellation becomes
+    ``TimeoutError``), but the deadline runs on the injected clock, so I/O timeouts behave the
+    same in flight and in virtual time. A cancellation from elsewhere stays a cancellation.
     """
-    task = asyncio.ensure_future(aw)
-    timer = asyncio.ensure_future(clock.sleep(timeout_s))
-    try:
-        done, _ = await asyncio.wait({task, timer}, return_when=asyncio.FIRST_COMPLETED)
-    except asyncio.CancelledError:
+    task = asyncio.current_task()
+    if task is None:
+        raise RuntimeError("wait_for needs a running task")
+    expired = False
+
+    def expire() -> None:
+        nonlocal expired
+        expired = True
         task.cancel()
+
+    timer = clock.call_at(clock.now() + timeout_s, expire)
+    try:
+        result = await aw
+    except asyncio.CancelledError:
+        if expired and task.uncancel() == 0:
+            raise TimeoutError(f"no result within {timeout_s:.3f} s") from None
         raise
     finally:
         timer.cancel()
-    if task in done:
-        return task.result()
-    task.cancel()
-    raise TimeoutError(f"no result within {timeout_s:.3f} s")
+    if expired:  # ``aw`` swallowed the timer's cancellation and returned
+        task.uncancel()
+    return result
 
 
 async def ticks(

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from swarmd.runtime.clock import VirtualClock
+from swarmd.runtime.clock import Timer, VirtualClock
 from swarmd.sim.runner import Simulation
 
 
@@ -34,6 +34,9 @@ class OffsetClock:
 
     async def sleep_until(self, deadline: float) -> None:
         await self.base.sleep_until(deadline - self.offset)
+
+    def call_at(self, deadline: float, callback: Callable[[], object]) -> Timer:
+        return self.base.call_at(deadline - self.offset, callback)
 
 
 def formation_t0(sim: Simulation) -> float | None:
