@@ -49,6 +49,17 @@ def test_short_mission_meets_the_bounds(logged_run: tuple[SimReport, Path]) -> N
         ]
 
 
+def test_every_daemon_task_is_metered(logged_run: tuple[SimReport, Path]) -> None:
+    report, _ = logged_run
+    cpu = report.task_cpu_s
+    flight_tasks = {"camera", "servo", "vio", "ranging", "estimator", "controller", "flight"}
+    assert flight_tasks <= set(cpu)
+    # each ran at its rate for the whole flight: at least 0.1 ms of CPU per drone per second
+    assert all(cpu[k] > 1e-4 * 4 * report.sim_seconds for k in flight_tasks), cpu
+    assert 0.0 < report.camera_model_cpu_s < cpu["camera"]
+    assert sum(cpu.values()) < report.wall_seconds  # one thread: no more CPU than time passed
+
+
 def test_same_seed_same_result(logged_run: tuple[SimReport, Path]) -> None:
     first, _ = logged_run
     cfg = load_config(REPO / "configs" / "circle4.toml")

@@ -1,13 +1,26 @@
-"""Supervisor: dependency order, faults (exception, stall) reach the hook, restart, shutdown."""
+"""Supervisor: dependency order, faults (exception, stall) reach the hook, restart, shutdown,
+per-task CPU metering and the daemon's CPU report."""
 
 from __future__ import annotations
 
 import asyncio
+import time
+from pathlib import Path
 
 import pytest
+from structlog.testing import capture_logs
 
-from swarmd.runtime.clock import VirtualClock
-from swarmd.runtime.supervisor import Fault, Supervisor, TaskContext, TaskSpec, TaskState
+from swarmd.config import load_config
+from swarmd.daemon.app import CPU_REPORT_PERIOD_S, Daemon
+from swarmd.runtime.clock import MonotonicClock, VirtualClock
+from swarmd.runtime.supervisor import (
+    Fault,
+    Supervisor,
+    TaskContext,
+    TaskFactory,
+    TaskSpec,
+    TaskState,
+)
 
 
 async def _drive(clock: VirtualClock, sup: Supervisor, until: float) -> int:
@@ -118,3 +131,89 @@ def test_declaration_errors() -> None:
         sup.add(TaskSpec("a", noop))
     with pytest.raises(ValueError, match="undeclared"):
         sup.add(TaskSpec("b", noop, after=("zzz",)))
+
+
+async def test_each_step_of_a_task_is_metered_on_the_cpu_clock() -> None:
+    clock = VirtualClock()
+    cpu = 0.0
+    cost = {"busy": 0.004, "idle": 0.0}
+
+    def cpu_clock() -> float:
+        return cpu
+
+    def burner(name: str) -> TaskFactory:
+        async def run(ctx: TaskContext) -> None:
+            nonlocal cpu
+            while not ctx.stopping.is_set():
+                cpu += cost[name]  # what this step "computes"
+                await ctx.clock.sleep(0.1)
+
+        return run
+
+    sup = Supervisor(clock, cpu_clock=cpu_clock)
+    sup.add(TaskSpec("busy", burner("busy")))
+    sup.add(TaskSpec("idle", burner("idle")))
+    await _drive(clock, sup, 1.0)
+    spent = sup.cpu_seconds()
+    assert list(spent) == ["busy", "idle"]
+    # steps at t = 0, 0.1, ..., 1.0, plus the one that sees the stop and returns (no cost)
+    assert spent["busy"] == pytest.approx(11 * 0.004)
+    assert spent["idle"] == 0.0
+
+
+async def test_metering_passes_cancellation_into_the_task_and_counts_real_cpu() -> None:
+    clock = MonotonicClock()
+    cleaned_up: list[str] = []
+
+    async def spinner(ctx: TaskContext) -> None:
+        end = time.thread_time() + 0.03
+        while time.thread_time() < end:  # 30 ms of CPU in one step
+            pass
+        try:
+            await asyncio.Event().wait()  # ignores the stop: only a cancellation ends it
+        except asyncio.CancelledError:
+            cleaned_up.append("spinner")
+            raise
+
+    async def sleeper(ctx: TaskContext) -> None:
+        await ctx.stopping.wait()
+
+    sup = Supervisor(clock, graceful_s=0.05, shutdown_s=0.5)
+    sup.add(TaskSpec("spinner", spinner))
+    sup.add(TaskSpec("sleeper", sleeper))
+    runner = asyncio.create_task(sup.run())
+    await asyncio.sleep(0.1)
+    sup.request_stop()
+    assert await runner == 0
+    assert cleaned_up == ["spinner"]
+    assert sup.state("spinner") == TaskState.RUNNING and sup.faults == []
+    spent = sup.cpu_seconds()
+    assert 0.03 <= spent["spinner"] < 0.2
+    assert spent["sleeper"] < 0.005
+
+
+async def test_daemon_logs_each_tasks_cpu_share_every_period(circle4_path: Path) -> None:
+    clock = VirtualClock()
+
+    async def spin(ctx: TaskContext) -> None:
+        while not ctx.stopping.is_set():
+            end = time.thread_time() + 0.005
+            while time.thread_time() < end:  # 5 ms of CPU per simulated second: 0.5 %
+                pass
+            await ctx.clock.sleep(1.0)
+
+    daemon = Daemon(
+        load_config(circle4_path), 0, clock=clock, extra_tasks=lambda d: [TaskSpec("spin", spin)]
+    )
+    with capture_logs() as logs:
+        runner = asyncio.create_task(daemon.run(install_signals=False))
+        await clock.run_until(2 * CPU_REPORT_PERIOD_S + 1.0)
+        daemon.stop()
+        await clock.advance(1.0)
+        assert await runner == 0
+    reports = [e for e in logs if e["event"] == "daemon.cpu"]
+    assert len(reports) == 2
+    for r in reports:
+        assert set(r["tasks_pct"]) == {"health", "spin"}
+        assert 0.5 <= r["tasks_pct"]["spin"] < 1.5
+        assert r["total_pct"] == pytest.approx(sum(r["tasks_pct"].values()), abs=0.02)

@@ -15,13 +15,17 @@ from swarmd.runtime.supervisor import Fault, Supervisor, TaskContext, TaskSpec
 
 log = structlog.get_logger(__name__)
 
+CPU_REPORT_PERIOD_S = 60.0
+
 
 class Daemon:
     """One drone's daemon: tasks, supervisor, signals and systemd integration.
 
     ``extra_tasks`` lets callers (the flight wiring, the simulator, tests) add task specs; the
     health task is always present: it pings the systemd watchdog only while no task is stalled
-    (a failed task is restarted by the supervisor; a stuck one is what systemd restarts us for).
+    (a failed task is restarted by the supervisor; a stuck one is what systemd restarts us for),
+    and every ``CPU_REPORT_PERIOD_S`` logs ``daemon.cpu``: each task's share of one core over
+    that period, in percent.
     """
 
     def __init__(
@@ -56,12 +60,19 @@ class Daemon:
         period = min(1.0, self.notifier.watchdog_period_s or 1.0)
         await self.supervisor.wait_started()
         self.notifier.ready(f"drone {self.drone.index} ({self.drone.name}) running")
-        async for _ in ticks(ctx.clock, period):
+        report_t, report_cpu = ctx.clock.now(), self.supervisor.cpu_seconds()
+        async for now in ticks(ctx.clock, period):
             if ctx.stopping.is_set():
                 return
             ctx.beat()
             if not self.supervisor.stalled:
                 self.notifier.watchdog()
+            if now - report_t >= CPU_REPORT_PERIOD_S:
+                cpu = self.supervisor.cpu_seconds()
+                pct = {k: round(100 * (v - report_cpu.get(k, 0.0)) / (now - report_t), 2)
+                       for k, v in cpu.items()}  # fmt: skip
+                log.info("daemon.cpu", total_pct=round(sum(pct.values()), 2), tasks_pct=pct)
+                report_t, report_cpu = now, cpu
 
     async def run(self, *, install_signals: bool = True) -> int:
         """Run until SIGTERM/SIGINT (or :meth:`stop`); returns the exit code."""

@@ -12,6 +12,9 @@
 * Shutdown is graceful, then forced: every task sees :attr:`TaskContext.stopping` set and gets
   ``graceful_s`` to return; whatever is left is cancelled and awaited for the rest of
   ``shutdown_s``.
+* Every step of a task (each resumption until it suspends again) is metered on a CPU clock
+  (``time.thread_time``: CPU seconds of the event-loop thread), so :meth:`Supervisor.cpu_seconds`
+  says what each task costs. Work a task hands to other threads or tasks is not counted.
 """
 
 from __future__ import annotations
@@ -19,8 +22,10 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import enum
-from collections.abc import Awaitable, Callable
+import time
+from collections.abc import Awaitable, Callable, Generator
 from dataclasses import dataclass, field
+from typing import Any
 
 import structlog
 
@@ -57,6 +62,7 @@ class TaskContext:
     stopping: asyncio.Event
     last_beat: float = 0.0
     log: structlog.typing.FilteringBoundLogger = field(default_factory=lambda: log)
+    cpu_s: float = 0.0  # CPU seconds of the task's steps so far, over all its runs
 
     def beat(self) -> None:
         """Record progress (tasks with a stall timeout must call this regularly)."""
@@ -65,6 +71,40 @@ class TaskContext:
 
 TaskFactory = Callable[[TaskContext], Awaitable[None]]
 FaultHook = Callable[[Fault], Awaitable[None] | None]
+CpuClock = Callable[[], float]
+
+
+class _Metered:
+    """Awaits ``aw``, adding the ``cpu_clock`` time of each of its steps to ``ctx.cpu_s``.
+
+    It drives ``aw``'s iterator as the task would: what ``aw`` yields (the future it waits on)
+    goes up to the task, and what the task sends or throws in (a result, a cancellation) goes
+    down to ``aw``.
+    """
+
+    __slots__ = ("_aw", "_cpu_clock", "_ctx")
+
+    def __init__(self, aw: Awaitable[None], ctx: TaskContext, cpu_clock: CpuClock) -> None:
+        self._aw, self._ctx, self._cpu_clock = aw, ctx, cpu_clock
+
+    def __await__(self) -> Generator[Any, Any, None]:
+        it = self._aw.__await__()
+        ctx, cpu = self._ctx, self._cpu_clock
+        value: Any = None
+        error: BaseException | None = None
+        while True:
+            t0 = cpu()
+            try:
+                yielded = it.send(value) if error is None else it.throw(error)
+            except StopIteration:
+                return
+            finally:
+                ctx.cpu_s += cpu() - t0
+            value, error = None, None
+            try:
+                value = yield yielded
+            except BaseException as exc:  # cancellation, GeneratorExit: the awaited code decides
+                error = exc
 
 
 @dataclass(frozen=True, slots=True)
@@ -103,8 +143,10 @@ class Supervisor:
         shutdown_s: float = 2.0,
         restart_backoff_s: tuple[float, float] = (0.2, 5.0),
         check_period_s: float = 0.05,
+        cpu_clock: CpuClock = time.thread_time,
     ) -> None:
         self.clock = clock
+        self.cpu_clock = cpu_clock
         self.on_fault = on_fault
         self.graceful_s = graceful_s
         self.shutdown_s = shutdown_s
@@ -135,6 +177,10 @@ class Supervisor:
 
     def state(self, name: str) -> TaskState:
         return self._entries[name].state
+
+    def cpu_seconds(self) -> dict[str, float]:
+        """CPU seconds each task's steps have taken so far (by declaration order)."""
+        return {name: self._entries[name].ctx.cpu_s for name in self._order}
 
     @property
     def healthy(self) -> bool:
@@ -195,7 +241,7 @@ class Supervisor:
 
     async def _wrap(self, entry: _Entry) -> None:
         structlog.contextvars.bind_contextvars(task=entry.spec.name)
-        await entry.spec.run(entry.ctx)
+        await _Metered(entry.spec.run(entry.ctx), entry.ctx, self.cpu_clock)
 
     async def _check(self) -> None:
         now = self.clock.now()

@@ -8,6 +8,7 @@ the flight ones.
 from __future__ import annotations
 
 import math
+import time
 from collections.abc import AsyncIterator
 
 from swarmd.comms.transport import ReceiveQueue
@@ -97,7 +98,8 @@ class SimCamera:
     then delivered ``capture_latency_s`` later, like a real camera. ``geometric`` frames carry
     the markers measured from projected, noisy corners through the real PnP path; ``rendered``
     frames carry the image (the daemon's detector searches it). ``blind`` blacks the camera out
-    (fault injection): frames keep coming, empty.
+    (fault injection): frames keep coming, empty. ``cpu_s``: CPU seconds spent projecting or
+    rendering so far (the simulator's cost, not the daemon's).
     """
 
     def __init__(
@@ -117,6 +119,7 @@ class SimCamera:
         self._period = 1.0 / cfg.sim.camera_rate_hz
         self._next: float | None = None
         self.blind = False
+        self.cpu_s = 0.0
         self.hidden: set[int] = set()  # marker ids no camera sees (fault injection)
         model = CameraModel.from_config(d.camera)
         mount = CameraMount.from_config(d.camera)
@@ -153,14 +156,15 @@ class SimCamera:
         if self.blind:
             await self.clock.sleep(self._latency)
             return CameraFrame(t)
+        cpu0 = time.thread_time()
         poses = self.poses()
         me = next(p for p in poses if p.marker_id == self._markers[self.i])
         self.servo.advance(self.world.t)
         angle = self.servo.camera_angle_rad(ticks_ccw_from_above=self._ccw)
         if self._renderer is not None:
-            image = self._renderer.render(me, angle, poses)
-            await self.clock.sleep(self._latency)
-            return CameraFrame(t, image=image)
-        markers = tuple(self._geometric.observe(me, angle, poses))
+            frame = CameraFrame(t, image=self._renderer.render(me, angle, poses))
+        else:
+            frame = CameraFrame(t, markers=tuple(self._geometric.observe(me, angle, poses)))
+        self.cpu_s += time.thread_time() - cpu0
         await self.clock.sleep(self._latency)
-        return CameraFrame(t, markers=markers)
+        return frame

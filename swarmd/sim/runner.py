@@ -139,6 +139,11 @@ class SimReport:
     faults: list[str]
     options: dict[str, Any] = field(default_factory=dict)
     trace: FlightTrace | None = None
+    #: CPU seconds per daemon task, summed over the drones (simulated drivers included: the
+    #: camera task's share holds ``camera_model_cpu_s``); not in :meth:`as_json`, which is
+    #: reproducible per seed
+    task_cpu_s: dict[str, float] = field(default_factory=dict)
+    camera_model_cpu_s: float = 0.0  # the simulated cameras: projection or rendering
 
     def as_json(self) -> dict[str, Any]:
         return {
@@ -409,6 +414,10 @@ class Simulation:
             [(h.t, h.new.value, h.reason) for h in d.runtime.flight.machine.history]
             for d in self.drones
         ]
+        task_cpu: dict[str, float] = {}
+        for d in self.drones:
+            for name, cpu in d.daemon.supervisor.cpu_seconds().items():
+                task_cpu[name] = task_cpu.get(name, 0.0) + cpu
         return SimReport(
             metrics=self.metrics.summary(),
             sim_seconds=self.clock.now(),
@@ -418,6 +427,8 @@ class Simulation:
             faults=faults,
             options=self._options(),
             trace=self.trace,
+            task_cpu_s=task_cpu,
+            camera_model_cpu_s=sum(d.camera.cpu_s for d in self.drones if d.camera is not None),
         )
 
     def _options(self) -> dict[str, Any]:
