@@ -154,7 +154,7 @@ async def test_wait_for_passes_an_outside_cancellation_through() -> None:
 async def test_wait_for_times_out_on_the_monotonic_clock() -> None:
     clock = MonotonicClock()
     t0 = clock.now()
-    with pytest.raises(TimeoutError, match="0.020 s"):
+    with pytest.raises(TimeoutError, match=r"0\.020 s"):
         await wait_for(clock, asyncio.sleep(5.0), 0.02)
     assert 0.02 <= clock.now() - t0 < 1.0
     assert await wait_for(clock, asyncio.sleep(0.0, "done"), 1.0) == "done"
