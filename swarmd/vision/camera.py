@@ -178,12 +178,9 @@ class CameraModel:
             v = np.column_stack([n, np.ones(len(n))])
             unit: Array = v / np.linalg.norm(v, axis=1, keepdims=True)
             return unit
-        mx = (p[:, 0] - self.cx) / self.fx
-        my = (p[:, 1] - self.cy) / self.fy
-        theta_d = np.hypot(mx, my)
-        theta = _invert_fisheye(theta_d, self.dist_coeffs)
-        scale = np.divide(np.sin(theta), theta_d, out=np.ones_like(theta_d), where=theta_d > 1e-12)
-        return np.column_stack([mx * scale, my * scale, np.cos(theta)])
+        out = np.empty((p.shape[0], 3))
+        _fisheye_rays_kernel(np.ascontiguousarray(p), self._f_xy, self._c_xy, self._dist, out)
+        return out
 
     def _theta_d(self, theta: Array) -> Array:
         """Fisheye distorted angle ``theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``."""
@@ -214,18 +211,39 @@ class CameraModel:
         return np.asarray(np.arccos(np.clip(r[:, 2], -1.0, 1.0)), dtype=np.float64)
 
 
-def _invert_fisheye(theta_d: Array, k: Array) -> Array:
-    """Solve ``theta (1 + k1 theta^2 + ... + k4 theta^8) = theta_d`` for theta (Newton from
-    ``theta = theta_d``, at most 12 steps, stopping once a step is below 1e-15 rad)."""
-    flat = np.ascontiguousarray(theta_d, dtype=np.float64).reshape(-1)
-    out = np.empty_like(flat)
-    _invert_fisheye_kernel(flat, np.ascontiguousarray(k, dtype=np.float64)[:4], out)
-    return out.reshape(np.shape(theta_d))
+@jit
+def _fisheye_rays_kernel(px: Array, f_xy: Array, c_xy: Array, k: Array, out: Array) -> None:
+    """Fisheye rays: ``m = (px - c) / f``, ``theta_d = |m|``, ``theta`` from ``theta_d`` (Newton,
+    :func:`_invert_fisheye_kernel`), ``out = (m sin(theta) / theta_d, cos(theta))``.
+
+    Bit-identical to the numpy expression (same IEEE operations, the same libm functions).
+    Separate loops, as numpy would run them, let the divisions vectorise and the libm calls
+    pipeline (``sin`` and ``cos`` of one angle share a ``sincos`` call); one fused loop runs at
+    half the speed."""
+    n_px = px.shape[0]
+    for n in range(n_px):
+        out[n, 0] = (px[n, 0] - c_xy[0]) / f_xy[0]
+        out[n, 1] = (px[n, 1] - c_xy[1]) / f_xy[1]
+    theta_d = np.empty(n_px)
+    for n in range(n_px):
+        theta_d[n] = math.hypot(out[n, 0], out[n, 1])
+    theta = np.empty(n_px)
+    _invert_fisheye_kernel(theta_d, k, theta)
+    for n in range(n_px):
+        out[n, 2] = math.cos(theta[n])
+        scale = math.sin(theta[n]) / theta_d[n] if theta_d[n] > 1e-12 else 1.0
+        out[n, 0] *= scale
+        out[n, 1] *= scale
 
 
 @jit
 def _invert_fisheye_kernel(theta_d: Array, k: Array, out: Array) -> None:
+    """Solve ``theta (1 + k1 theta^2 + ... + k4 theta^8) = theta_d`` for theta (Newton from
+    ``theta = theta_d``, at most 12 steps, stopping once a step is below 1e-15 rad)."""
     k1, k2, k3, k4 = k[0], k[1], k[2], k[3]
+    if k1 == 0.0 and k2 == 0.0 and k3 == 0.0 and k4 == 0.0:  # no distortion: Newton's 1st step is 0
+        out[:] = theta_d
+        return
     for n in range(theta_d.shape[0]):
         target = theta_d[n]
         theta = target
