@@ -27,9 +27,10 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from swarmd.jit import jit
 from swarmd.vision.camera import CameraModel
 from swarmd.vision.chain import CameraMount
-from swarmd.vision.markers import MARKERS_PER_DRONE, aruco_dictionary
+from swarmd.vision.markers import MARKERS_PER_DRONE, aruco_dictionary, drone_marker_corners_frd
 from swarmd.vision.markers import NEXT_CORNER as _NEXT
 from swarmd.vision.scene import CameraPose, DronePose, VisibleMarker, facing_markers
 
@@ -41,6 +42,53 @@ _MARKER_CELLS = 6  # 4x4 data bits + 1-cell black border each side (DICT_4X4_*)
 _BLACK = 30.0
 _WHITE = 215.0
 _BODY_GREY = 65.0
+_PLATE_CORNERS = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])  # (x, y) signs
+
+
+def _body_points_frd(radius_m: float, half_height_m: float) -> Array:
+    """Body silhouette points in body FRD: 40 on the edges of the ``2 radius`` square prism of
+    height ``2 half_height`` (its hull is the silhouette), then the inner and outer end of each
+    arm (``radius`` and ``2.6 radius`` out along the diagonals, at the top of the body)."""
+    r, z = radius_m, half_height_m
+    s = np.linspace(-1.0, 1.0, 5)
+    edge = [(a * r, b * r, c * z) for a in (-1, 1) for b in s for c in (-1, 1)]
+    edge += [(b * r, a * r, c * z) for a in (-1, 1) for b in s for c in (-1, 1)]
+    arms = []
+    for k in range(MARKERS_PER_DRONE):
+        a = (k + 0.5) * math.pi / 2
+        d = np.array([math.cos(a), math.sin(a), 0.0])
+        arms += [r * d - (0, 0, z), 2.6 * r * d - (0, 0, z)]
+    return np.vstack([np.array(edge), np.array(arms)])
+
+
+@jit
+def _texture_coords(
+    hom: Array, lim: float, tex_map: NDArray[np.float32], mask: NDArray[np.float32]
+) -> None:
+    """Texture pixel ``(u, v) = (h_x, h_y) / h_z`` of each homogeneous ``h = H^-1 r`` (N, 3) and
+    ``mask`` 1 where the ray meets the plate in front of the camera (``h_z > 0``) inside the
+    texture (``-0.5 <= u, v <= lim``); elsewhere mask 0 and ``(0, 0)``, a cheap texel to sample
+    (inside the texture: no border handling) that the mask then zeroes."""
+    for n in range(hom.shape[0]):
+        hz = hom[n, 2]
+        u = hom[n, 0] / hz if hz > 1e-12 else -1.0
+        v = hom[n, 1] / hz if hz > 1e-12 else -1.0
+        inside = -0.5 <= u <= lim and -0.5 <= v <= lim
+        tex_map[n, 0] = u if inside else 0.0
+        tex_map[n, 1] = v if inside else 0.0
+        mask[n] = 1.0 if inside else 0.0
+
+
+@jit
+def _expose(
+    frame: NDArray[np.float32], noise: NDArray[np.float32], dy: int, dx: int, out: Image
+) -> None:
+    """``out = uint8(clip(frame + noise[dy:, dx:], 0, 255))`` (float32 sum, truncation), in one
+    pass over the frame instead of numpy's three."""
+    lo, hi = np.float32(0.0), np.float32(255.0)
+    for i in range(frame.shape[0]):
+        for j in range(frame.shape[1]):
+            out[i, j] = np.uint8(min(max(frame[i, j] + noise[dy + i, dx + j], lo), hi))
 
 
 class RenderedCamera:
@@ -73,10 +121,16 @@ class RenderedCamera:
         self._textures: dict[int, NDArray[np.float32]] = {}
         self._pano_width = max(camera.width, round(2 * math.pi * camera.fx))
         self._pano = self._make_background(background)
+        self._body_frd = _body_points_frd(body_radius_m, 0.75 * marker_size_m)
+        self._corners_frd = drone_marker_corners_frd(body_radius_m, marker_size_m)
+        self._tex_px = (self._cells + 2) * _CELL_PX  # texture side: the plate's cells + border
+        self._plate_m = marker_size_m * (self._cells + 2) / self._cells
         pad = 32
         self._noise = self._rng.normal(
             0.0, max(noise_sigma, 1e-6), (camera.height + pad, camera.width + pad)
         ).astype(np.float32)
+        if noise_sigma <= 0:
+            self._noise[:] = 0.0
 
     # -- scene pieces -------------------------------------------------------------------------
 
@@ -125,47 +179,47 @@ class RenderedCamera:
         return self._pano[:, x0 : x0 + self.camera.width].copy()
 
     def _paint_body(self, frame: NDArray[np.float32], pose: CameraPose, drone: DronePose) -> None:
-        r = self.body_radius_m
-        half_h = 0.75 * self.marker_size_m
         r_ned_frd = drone.attitude.r_ned_frd()
         pos = np.asarray(drone.pos_ned, dtype=np.float64)
-        s = np.linspace(-1.0, 1.0, 5)
-        edge = [(a * r, b * r, c * half_h) for a in (-1, 1) for b in s for c in (-1, 1)]
-        edge += [(b * r, a * r, c * half_h) for a in (-1, 1) for b in s for c in (-1, 1)]
-        pts_cam = pose.to_cam(pos + np.array(edge) @ r_ned_frd.T)
-        px, valid = self.camera.project(pts_cam)
-        if valid.sum() >= 3:
-            hull = cv2.convexHull((px[valid] * 16).astype(np.int32))
+        pts_cam = pose.to_cam(pos + self._body_frd @ r_ned_frd.T)
+        px, valid = self.camera.project(pts_cam)  # hull points, then the two ends of each arm
+        n_hull = len(self._body_frd) - 2 * MARKERS_PER_DRONE
+        hull_px, hull_valid = px[:n_hull], valid[:n_hull]
+        if hull_valid.sum() >= 3:
+            hull = cv2.convexHull((hull_px[hull_valid] * 16).astype(np.int32))
             cv2.fillConvexPoly(frame, hull, _BODY_GREY, lineType=cv2.LINE_AA, shift=4)
-        for k in range(MARKERS_PER_DRONE):  # arms along the diagonals, at the top of the body
-            a = (k + 0.5) * math.pi / 2
-            d = np.array([math.cos(a), math.sin(a), 0.0])
-            ends_frd = np.array([r * d - (0, 0, half_h), 2.6 * r * d - (0, 0, half_h)])
-            ends_cam = pose.to_cam(pos + ends_frd @ r_ned_frd.T)
-            epx, ev = self.camera.project(ends_cam)
-            if ev.all():
-                depth = float(np.linalg.norm(ends_cam.mean(axis=0)))
+        for k in range(n_hull, len(px), 2):
+            if valid[k] and valid[k + 1]:
+                mid = (pts_cam[k] + pts_cam[k + 1]) / 2
+                depth = math.sqrt(mid.dot(mid))
                 width = max(1, round(0.02 * self.camera.fx / max(depth, 0.1)))
-                p0, p1 = (tuple(int(v * 16) for v in e) for e in epx)
+                p0, p1 = (px[k : k + 2] * 16).astype(np.int64).tolist()
                 cv2.line(frame, p0, p1, _BODY_GREY, width, cv2.LINE_AA, shift=4)
 
-    def _paint_marker(self, frame: NDArray[np.float32], vm: VisibleMarker) -> None:
-        tex = self._texture(vm.marker_id)
-        t_px = tex.shape[0]
-        plate_m = self.marker_size_m * (self._cells + 2) / self._cells
-        x_axis, y_axis = vm.r_cam_mk[:, 0], vm.r_cam_mk[:, 1]
-        step = plate_m / t_px
-        # texture pixel (u, v) centre -> camera-frame point o + u a + v b
-        a = step * x_axis
-        b = -step * y_axis
-        o = vm.centre_cam - (plate_m / 2 - step / 2) * x_axis + (plate_m / 2 - step / 2) * y_axis
-        h_inv = np.linalg.inv(np.column_stack([a, b, o]))
-        plate_cam = vm.centre_cam + (plate_m / 2) * np.array(
-            [s1 * x_axis + s2 * y_axis for s1, s2 in ((-1, 1), (1, 1), (1, -1), (-1, -1))]
+    def _plates(self, visible: Sequence[VisibleMarker]) -> tuple[Array, Array, NDArray[np.bool_]]:
+        """Geometry of each visible marker's plate (the marker and its white border), all at once.
+
+        Texture pixel ``(u, v)``'s centre is the camera-frame point ``o + u a + v b`` (``a``,
+        ``b``: one texture pixel along the marker's x and -y axes, ``o``: the top-left pixel's
+        centre), i.e. ``H = [a b o]`` maps ``(u, v, 1)`` to it. Returns ``H^-1`` (M, 3, 3), the
+        plate corner pixels (M, 4, 2) and whether each corner projects (M, 4).
+        """
+        r_cam_mk = np.array([vm.r_cam_mk for vm in visible]).reshape(-1, 3, 3)
+        centre = np.array([vm.centre_cam for vm in visible]).reshape(-1, 3)
+        x_axis, y_axis = r_cam_mk[:, :, 0], r_cam_mk[:, :, 1]
+        half, step = self._plate_m / 2, self._plate_m / self._tex_px
+        o = centre - (half - step / 2) * x_axis + (half - step / 2) * y_axis
+        h_inv = np.linalg.inv(np.stack([step * x_axis, -step * y_axis, o], axis=2))
+        corners = centre[:, None] + half * (
+            _PLATE_CORNERS[:, :1] * x_axis[:, None] + _PLATE_CORNERS[:, 1:] * y_axis[:, None]
         )
-        plate_px, valid = self.camera.project(plate_cam)
-        if not valid.all():
-            return
+        px, valid = self.camera.project(corners.reshape(-1, 3))
+        return h_inv, px.reshape(-1, 4, 2), valid.reshape(-1, 4)
+
+    def _paint_marker(
+        self, frame: NDArray[np.float32], vm: VisibleMarker, h_inv: Array, plate_px: Array
+    ) -> None:
+        tex = self._texture(vm.marker_id)
         cam = self.camera
         x0 = max(0, math.floor(plate_px[:, 0].min()) - 2)
         y0 = max(0, math.floor(plate_px[:, 1].min()) - 2)
@@ -176,24 +230,20 @@ class RenderedCamera:
             return
         side_px = float(np.max(np.linalg.norm(plate_px - plate_px[_NEXT], axis=1)))
         ss = 4 if side_px < 32 else 2
-        us = x0 + (np.arange(w * ss) + 0.5) / ss - 0.5
-        vs = y0 + (np.arange(h * ss) + 0.5) / ss - 0.5
-        grid = np.stack(np.meshgrid(us, vs), axis=-1).reshape(-1, 2)
-        rays = cam.rays(grid)
-        hom = rays @ h_inv.T
-        wz = hom[:, 2]
-        front = wz > 1e-12
-        safe = np.where(front, wz, 1.0)
-        u = hom[:, 0] / safe
-        v = hom[:, 1] / safe
-        lim = t_px - 0.5
-        inside = front & (u >= -0.5) & (u <= lim) & (v >= -0.5) & (v <= lim)
-        map_x = np.where(inside, u, -10.0).astype(np.float32).reshape(h * ss, w * ss)
-        map_y = np.where(inside, v, -10.0).astype(np.float32).reshape(h * ss, w * ss)
-        shade = 0.55 + 0.45 * max(0.0, vm.cos_view)
-        sampled = cv2.remap(tex, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-        mask = inside.reshape(h * ss, w * ss).astype(np.float32)
-        premul = cv2.resize(sampled * mask * shade, (w, h), interpolation=cv2.INTER_AREA)
+        grid = np.empty((h * ss, w * ss, 2))  # sub-pixel centres (u, v) of the ss x ss grid
+        grid[:, :, 0] = x0 + (np.arange(w * ss) + 0.5) / ss - 0.5
+        grid[:, :, 1] = (y0 + (np.arange(h * ss) + 0.5) / ss - 0.5)[:, None]
+        hom = cam.rays(grid) @ h_inv.T
+        tex_map = np.empty((h * ss, w * ss, 2), np.float32)
+        mask = np.empty((h * ss, w * ss), np.float32)
+        _texture_coords(hom, self._tex_px - 0.5, tex_map.reshape(-1, 2), mask.reshape(-1))
+        sampled = np.asarray(
+            cv2.remap(tex, tex_map, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE),
+            dtype=np.float32,
+        )
+        sampled *= mask
+        sampled *= 0.55 + 0.45 * max(0.0, vm.cos_view)  # shade
+        premul = cv2.resize(sampled, (w, h), interpolation=cv2.INTER_AREA)
         alpha = cv2.resize(mask, (w, h), interpolation=cv2.INTER_AREA)
         roi = frame[y0:y1, x0:x1]
         roi *= 1.0 - alpha
@@ -224,21 +274,26 @@ class RenderedCamera:
             marker_size_m=self.marker_size_m,
             body_radius_m=self.body_radius_m,
             min_cos_view=0.0,
+            corners_frd=self._corners_frd,
         )
-        depth = [float(np.linalg.norm(pose.to_cam(np.asarray(d.pos_ned)))) for d in others]
+        h_inv, plate_px, plate_valid = self._plates(visible)
+        centres = [pose.to_cam(np.asarray(d.pos_ned, dtype=np.float64)) for d in others]
+        depth = [float(np.linalg.norm(c)) for c in centres]
         for j in sorted(range(len(others)), key=lambda i: -depth[i]):
-            centre = pose.to_cam(np.asarray(others[j].pos_ned, dtype=np.float64))
-            if float(np.linalg.norm(centre)) < 1e-3:
+            if depth[j] < 1e-3:
                 continue
             self._paint_body(frame, pose, others[j])
-            faces = [vm for vm in visible if vm.drone == j]
-            for vm in sorted(faces, key=lambda m: -float(np.linalg.norm(m.centre_cam))):
-                self._paint_marker(frame, vm)
+            faces = [m for m, vm in enumerate(visible) if vm.drone == j]
+            for m in sorted(faces, key=lambda m: -float(np.linalg.norm(visible[m].centre_cam))):
+                if plate_valid[m].all():
+                    self._paint_marker(frame, visible[m], h_inv[m], plate_px[m])
         blur_px = abs(angular_rate_rad_s) * self.exposure_s * self.camera.fx
         if blur_px >= 1.5:
             frame = np.asarray(cv2.blur(frame, (round(blur_px), 1)), dtype=np.float32)
+        dy = dx = 0  # without noise the noise image is zero
         if self.noise_sigma > 0:
             dy = int(self._rng.integers(0, self._noise.shape[0] - self.camera.height + 1))
             dx = int(self._rng.integers(0, self._noise.shape[1] - self.camera.width + 1))
-            frame += self._noise[dy : dy + self.camera.height, dx : dx + self.camera.width]
-        return np.clip(frame, 0.0, 255.0).astype(np.uint8)
+        image = np.empty(frame.shape, np.uint8)
+        _expose(np.ascontiguousarray(frame), self._noise, dy, dx, image)
+        return image
