@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -42,6 +43,7 @@ _MARKER_CELLS = 6  # 4x4 data bits + 1-cell black border each side (DICT_4X4_*)
 _BLACK = 30.0
 _WHITE = 215.0
 _BODY_GREY = 65.0
+_KEPT_MAX_SUBPX = 1 << 19  # 12 MB of rays: larger (very near) marker boxes are not kept
 _PLATE_CORNERS = np.array([[-1.0, 1.0], [1.0, 1.0], [1.0, -1.0], [-1.0, -1.0]])  # (x, y) signs
 
 
@@ -91,6 +93,66 @@ def _expose(
             out[i, j] = np.uint8(min(max(frame[i, j] + noise[dy + i, dx + j], lo), hi))
 
 
+def _subpixel_grid(x0: int, y0: int, x1: int, y1: int, ss: int) -> Array:
+    """Centres ``(u, v)`` of the ``ss x ss`` sub-pixels of pixels ``[x0, x1) x [y0, y1)``,
+    ``(h ss, w ss, 2)``; exact binary fractions, so any sub-box equals its own grid."""
+    grid = np.empty(((y1 - y0) * ss, (x1 - x0) * ss, 2))
+    grid[:, :, 0] = x0 + (np.arange((x1 - x0) * ss) + 0.5) / ss - 0.5
+    grid[:, :, 1] = (y0 + (np.arange((y1 - y0) * ss) + 0.5) / ss - 0.5)[:, None]
+    return grid
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class _RayWindow:
+    """Rays ``(h ss, w ss, 3)`` (read-only) through the sub-pixels of ``[x0, x1) x [y0, y1)``."""
+
+    ss: int
+    x0: int
+    y0: int
+    x1: int
+    y1: int
+    rays: Array
+
+    def holds(self, x0: int, y0: int, x1: int, y1: int, ss: int) -> bool:
+        return ss == self.ss and self.x0 <= x0 and self.y0 <= y0 and x1 <= self.x1 and y1 <= self.y1
+
+
+class _GridRays:
+    """Camera rays through the sub-pixel grids of marker boxes, reusing recent ones.
+
+    A marker's box moves a few pixels a frame: each box is computed widened by ``margin_px`` and
+    kept (the ``windows`` most recently used, up to ``_KEPT_MAX_SUBPX`` sub-pixels each); a box
+    inside a kept window is sliced from it, equal to computing it afresh.
+    """
+
+    def __init__(self, camera: CameraModel, windows: int = 8, margin_px: int = 4) -> None:
+        self._camera = camera
+        self._windows = windows
+        self._margin = margin_px
+        self._kept: list[_RayWindow] = []  # least recently used first
+
+    def __call__(self, x0: int, y0: int, x1: int, y1: int, ss: int) -> Array:
+        """Rays ``(N, 3)`` through the box's sub-pixels, row-major (as :func:`_subpixel_grid`)."""
+        win = next((w for w in self._kept if w.holds(x0, y0, x1, y1, ss)), None)
+        if win is not None:
+            self._kept.remove(win)
+        else:
+            cam, m = self._camera, self._margin
+            wx0, wy0 = max(0, x0 - m), max(0, y0 - m)
+            wx1, wy1 = min(cam.width, x1 + m), min(cam.height, y1 + m)
+            grid = _subpixel_grid(wx0, wy0, wx1, wy1, ss)
+            rays = cam.rays(grid).reshape(grid.shape[0], grid.shape[1], 3)
+            rays.setflags(write=False)
+            win = _RayWindow(ss, wx0, wy0, wx1, wy1, rays)
+        if win.rays.shape[0] * win.rays.shape[1] <= _KEPT_MAX_SUBPX:
+            self._kept.append(win)
+            del self._kept[: -self._windows]
+        box = win.rays[
+            (y0 - win.y0) * ss : (y1 - win.y0) * ss, (x0 - win.x0) * ss : (x1 - win.x0) * ss
+        ]
+        return np.ascontiguousarray(box).reshape(-1, 3)
+
+
 class RenderedCamera:
     """Renders ``camera``-sized grayscale frames of a scene of drones carrying ArUco markers."""
 
@@ -125,6 +187,7 @@ class RenderedCamera:
         self._corners_frd = drone_marker_corners_frd(body_radius_m, marker_size_m)
         self._tex_px = (self._cells + 2) * _CELL_PX  # texture side: the plate's cells + border
         self._plate_m = marker_size_m * (self._cells + 2) / self._cells
+        self._grid_rays = _GridRays(camera)
         pad = 32
         self._noise = self._rng.normal(
             0.0, max(noise_sigma, 1e-6), (camera.height + pad, camera.width + pad)
@@ -230,10 +293,7 @@ class RenderedCamera:
             return
         side_px = float(np.max(np.linalg.norm(plate_px - plate_px[_NEXT], axis=1)))
         ss = 4 if side_px < 32 else 2
-        grid = np.empty((h * ss, w * ss, 2))  # sub-pixel centres (u, v) of the ss x ss grid
-        grid[:, :, 0] = x0 + (np.arange(w * ss) + 0.5) / ss - 0.5
-        grid[:, :, 1] = (y0 + (np.arange(h * ss) + 0.5) / ss - 0.5)[:, None]
-        hom = cam.rays(grid) @ h_inv.T
+        hom = self._grid_rays(x0, y0, x1, y1, ss) @ h_inv.T
         tex_map = np.empty((h * ss, w * ss, 2), np.float32)
         mask = np.empty((h * ss, w * ss), np.float32)
         _texture_coords(hom, self._tex_px - 0.5, tex_map.reshape(-1, 2), mask.reshape(-1))
