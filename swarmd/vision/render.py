@@ -241,11 +241,22 @@ class RenderedCamera:
         x0 = round(yaw / (2 * math.pi) * self._pano_width) % self._pano_width
         return self._pano[:, x0 : x0 + self.camera.width].copy()
 
-    def _paint_body(self, frame: NDArray[np.float32], pose: CameraPose, drone: DronePose) -> None:
-        r_ned_frd = drone.attitude.r_ned_frd()
-        pos = np.asarray(drone.pos_ned, dtype=np.float64)
-        pts_cam = pose.to_cam(pos + self._body_frd @ r_ned_frd.T)
-        px, valid = self.camera.project(pts_cam)  # hull points, then the two ends of each arm
+    def _bodies(
+        self, pose: CameraPose, drones: Sequence[DronePose]
+    ) -> tuple[Array, Array, NDArray[np.bool_]]:
+        """Every drone's silhouette and arm points (:func:`_body_points_frd`) in the camera frame
+        (J, P, 3), their pixels (J, P, 2) and whether they project (J, P)."""
+        r_ned_frd = np.array([d.attitude.r_ned_frd() for d in drones]).reshape(-1, 3, 3)
+        pos = np.array([d.pos_ned for d in drones], dtype=np.float64).reshape(-1, 1, 3)
+        pts_cam = pose.to_cam(pos + self._body_frd @ r_ned_frd.transpose(0, 2, 1))
+        px, valid = self.camera.project(pts_cam.reshape(-1, 3))
+        n = len(self._body_frd)
+        return pts_cam, px.reshape(-1, n, 2), valid.reshape(-1, n)
+
+    def _paint_body(
+        self, frame: NDArray[np.float32], pts_cam: Array, px: Array, valid: NDArray[np.bool_]
+    ) -> None:
+        """Paint one drone from its :meth:`_bodies` points: the hull, then the arms."""
         n_hull = len(self._body_frd) - 2 * MARKERS_PER_DRONE
         hull_px, hull_valid = px[:n_hull], valid[:n_hull]
         if hull_valid.sum() >= 3:
@@ -337,12 +348,13 @@ class RenderedCamera:
             corners_frd=self._corners_frd,
         )
         h_inv, plate_px, plate_valid = self._plates(visible)
+        body_cam, body_px, body_valid = self._bodies(pose, others)
         centres = [pose.to_cam(np.asarray(d.pos_ned, dtype=np.float64)) for d in others]
         depth = [float(np.linalg.norm(c)) for c in centres]
         for j in sorted(range(len(others)), key=lambda i: -depth[i]):
             if depth[j] < 1e-3:
                 continue
-            self._paint_body(frame, pose, others[j])
+            self._paint_body(frame, body_cam[j], body_px[j], body_valid[j])
             faces = [m for m, vm in enumerate(visible) if vm.drone == j]
             for m in sorted(faces, key=lambda m: -float(np.linalg.norm(visible[m].centre_cam))):
                 if plate_valid[m].all():
