@@ -8,10 +8,11 @@ is painted far-to-near (painter's order, so nearer drones hide farther ones):
 2. per drone: a body silhouette (the convex hull of the projected marker prism, plus arms);
 3. per marker facing the camera: the real ``cv2.aruco`` marker image with a one-cell white
    border, mapped *exactly* through the lens model. For every (super-sampled) pixel ``q`` of the
-   marker's bounding box, the ray ``r = rays(q)`` is intersected with the marker plane through
-   the plane homography ``H = [a b o]`` (texture ``(u, v, 1)`` -> camera-frame point), i.e.
-   ``(u, v, 1) ~ H^-1 r``; the texture is sampled there and box-filtered back to pixel size,
-   which anti-aliases small markers. Brightness follows the viewing angle (Lambert-like);
+   marker's bounding box, the ray ``r = rays(q)`` (kept from recent boxes: it depends on the
+   camera only) is intersected with the marker plane through the plane homography
+   ``H = [a b o]`` (texture ``(u, v, 1)`` -> camera-frame point), i.e. ``(u, v, 1) ~ H^-1 r``;
+   the texture is sampled there and box-filtered back to pixel size, which anti-aliases small
+   markers. Brightness follows the viewing angle (Lambert-like);
 4. optional horizontal motion blur of ``|omega| * exposure * fx`` pixels (camera yaw rate);
 5. Gaussian sensor noise.
 
