@@ -261,7 +261,9 @@ class RenderedCamera:
         n_hull = len(self._body_frd) - 2 * MARKERS_PER_DRONE
         hull_px, hull_valid = px[:n_hull], valid[:n_hull]
         if hull_valid.sum() >= 3:
-            hull = cv2.convexHull((hull_px[hull_valid] * 16).astype(np.int32))
+            # a point barely in front of a pinhole lens projects far out: keep it within int32
+            fixed = np.clip(hull_px[hull_valid] * 16, -(2.0**30), 2.0**30).astype(np.int32)
+            hull = cv2.convexHull(fixed)
             cv2.fillConvexPoly(frame, hull, _BODY_GREY, lineType=cv2.LINE_AA, shift=4)
         for k in range(n_hull, len(px), 2):
             if valid[k] and valid[k + 1]:

@@ -1,10 +1,10 @@
-"""Rendered-camera cost and output equivalence (``swarmd.vision.render.RenderedCamera``).
+"""``swarmd bench render``: the simulator's rendered camera, its cost and its exact output.
 
-Run against any source tree by pointing ``PYTHONPATH`` at it::
+To check that a change to the renderer leaves its frames unchanged, dump from both source trees
+(``python -m`` imports the tree it is started in) and compare::
 
-    PYTHONPATH=<tree> python benchmarks/render_camera.py time [--frames 400]
-    PYTHONPATH=<tree> python benchmarks/render_camera.py dump frames.npz
-    python benchmarks/render_camera.py compare base.npz new.npz
+    cd <tree> && python -m swarmd bench render dump frames.npz
+    swarmd bench render compare base.npz new.npz
 
 * ``time``: median / p90 wall and thread-CPU time per ``render`` of a realistic scene: the
   default camera (800x600 fisheye, fx = 305.6 px) at 60 Hz, three other drones 1.5-4 m away
@@ -21,7 +21,6 @@ from __future__ import annotations
 import argparse
 import math
 import statistics
-import sys
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -34,6 +33,8 @@ from swarmd.vision.chain import Attitude, CameraMount
 from swarmd.vision.render import RenderedCamera
 from swarmd.vision.scene import DronePose
 
+NAME = "render"
+HELP = "rendered sim camera: time per frame, or dump / compare frames of fixed scenes"
 MARKER_M = 0.1
 RADIUS_M = 0.12
 MOUNT = CameraMount((0.05, 0.0, -0.08), 0.03)
@@ -116,7 +117,7 @@ def dump(path: str) -> None:
             frames[f"{name}/{k}"] = rc.render(
                 s.observer, s.servo_rad, [s.observer, *s.drones], angular_rate_rad_s=s.rate_rad_s
             )
-    np.savez_compressed(path, **frames)
+    np.savez_compressed(path, allow_pickle=False, **frames)
     print(f"{len(frames)} frames -> {path}")
 
 
@@ -168,17 +169,18 @@ def timing(frames: int, seed: int) -> None:
     )
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub = parser.add_subparsers(dest="cmd", required=True)
-    t = sub.add_parser("time")
+    t = sub.add_parser("time", help="median time per frame of a moving 3-drone scene")
     t.add_argument("--frames", type=int, default=400)
     t.add_argument("--seed", type=int, default=7)
-    sub.add_parser("dump").add_argument("path")
-    c = sub.add_parser("compare")
+    sub.add_parser("dump", help="render the fixed scenes into an .npz").add_argument("path")
+    c = sub.add_parser("compare", help="pixel differences between two dumps (exit 1 if any)")
     c.add_argument("a")
     c.add_argument("b")
-    args = parser.parse_args()
+
+
+def run(args: argparse.Namespace) -> int:
     if args.cmd == "time":
         timing(args.frames, args.seed)
     elif args.cmd == "dump":
@@ -186,7 +188,3 @@ def main() -> int:
     else:
         return compare(args.a, args.b)
     return 0
-
-
-if __name__ == "__main__":
-    sys.exit(main())
