@@ -114,4 +114,5 @@ def test_daemon_process_notifies_and_stops_on_sigterm_within_2s(
     _, stderr = proc.communicate()
     assert code == 0, stderr
     assert elapsed < 2.0
+    assert '"event": "supervisor.cancel"' not in stderr  # every task stopped without being forced
     assert '"event": "daemon.signal"' in stderr and '"drone": 1' in stderr

@@ -120,6 +120,34 @@ async def test_graceful_then_forced_shutdown() -> None:
     assert closed == ["polite", "stubborn"]
 
 
+async def test_readers_declared_cancel_on_stop_do_not_wait_for_the_grace() -> None:
+    clock = VirtualClock()
+    ended: list[tuple[str, float]] = []
+
+    async def reader(ctx: TaskContext) -> None:
+        try:
+            await asyncio.get_running_loop().create_future()  # waits for input, never the stop
+        finally:
+            ended.append(("reader", clock.now()))
+
+    async def finisher(ctx: TaskContext) -> None:
+        await ctx.stopping.wait()
+        await ctx.clock.sleep(0.01)  # e.g. one last setpoint
+        ended.append(("finisher", clock.now()))
+
+    sup = Supervisor(clock, graceful_s=1.0, shutdown_s=2.0)
+    sup.add(TaskSpec("reader", reader, cancel_on_stop=True))
+    sup.add(TaskSpec("finisher", finisher))
+    runner = asyncio.create_task(sup.run())
+    await clock.run_until(0.5)
+    sup.request_stop()
+    await clock.run_until(3.0)
+    assert await runner == 0
+    # the stop is seen at the next supervisor check (<= 0.05 s); nobody waited out the 1 s grace
+    assert sorted(name for name, _ in ended) == ["finisher", "reader"]
+    assert all(0.5 <= t <= 0.5 + 0.05 + 1e-9 for _, t in ended), ended
+
+
 def test_declaration_errors() -> None:
     sup = Supervisor(VirtualClock())
 

@@ -47,7 +47,9 @@ class Daemon:
         self.supervisor = Supervisor(
             self.clock, on_fault=self._on_fault, graceful_s=shutdown_grace_s
         )
-        self.supervisor.add(TaskSpec("health", self._health, stall_timeout_s=2.0))
+        self.supervisor.add(
+            TaskSpec("health", self._health, stall_timeout_s=2.0, cancel_on_stop=True)
+        )
         for spec in extra_tasks(self) if extra_tasks else []:
             self.supervisor.add(spec)
 

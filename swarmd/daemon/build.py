@@ -323,16 +323,32 @@ def build_drone(
     rt.specs = [
         # vio, ranging, camera and the links wait on their sensors: a silent sensor is stale data
         # (the flight task's business), not a stuck task; clock-driven tasks have stall limits
-        TaskSpec("vio", vio_task),
-        TaskSpec("ranging", ranging_task),
-        TaskSpec("ranging.health", rt.uwb_health.run, after=("ranging",), stall_timeout_s=2.0),
-        TaskSpec("link.rx", link_rx),
-        *([TaskSpec("command.rx", command_rx)] if command_link is not None else []),
-        TaskSpec("link.tx", link_tx, after=("vio",), stall_timeout_s=1.0),
+        TaskSpec("vio", vio_task, cancel_on_stop=True),
+        TaskSpec("ranging", ranging_task, cancel_on_stop=True),
+        TaskSpec(
+            "ranging.health",
+            rt.uwb_health.run,
+            after=("ranging",),
+            stall_timeout_s=2.0,
+            cancel_on_stop=True,
+        ),
+        TaskSpec("link.rx", link_rx, cancel_on_stop=True),
+        *(
+            [TaskSpec("command.rx", command_rx, cancel_on_stop=True)]
+            if command_link is not None
+            else []
+        ),
+        TaskSpec("link.tx", link_tx, after=("vio",), stall_timeout_s=1.0, cancel_on_stop=True),
         TaskSpec(
             "estimator", rt.estimator.run, after=("vio", "ranging", "link.rx"), stall_timeout_s=1.0
         ),
-        TaskSpec("planner", rt.planner.run, after=("estimator",), stall_timeout_s=2.0),
+        TaskSpec(
+            "planner",
+            rt.planner.run,
+            after=("estimator",),
+            stall_timeout_s=2.0,
+            cancel_on_stop=True,
+        ),
         TaskSpec(
             "controller", rt.controller.run, after=("estimator", "planner"), stall_timeout_s=1.0
         ),

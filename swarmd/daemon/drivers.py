@@ -206,7 +206,7 @@ async def _open_flight(
     async def uwb_task(ctx: TaskContext) -> None:
         await driver.run()
 
-    opened.tasks.append(TaskSpec("uwb", uwb_task))
+    opened.tasks.append(TaskSpec("uwb", uwb_task, cancel_on_stop=True))
     opened.closers.append(_sync_closer(driver.stop))
     if cfg.comms.transport == "uwb":
         uwb_radio = UwbTransport(driver)

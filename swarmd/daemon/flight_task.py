@@ -164,8 +164,21 @@ class FlightTask:
     async def run(self, ctx: TaskContext) -> None:
         self.clock = ctx.clock
         fcfg = self.cfg.flight
+        connecting = asyncio.ensure_future(
+            wait_for(ctx.clock, self.autopilot.connect(), fcfg.connect_timeout_s)
+        )
+        stopped = asyncio.ensure_future(ctx.stopping.wait())
         try:
-            await wait_for(ctx.clock, self.autopilot.connect(), fcfg.connect_timeout_s)
+            await asyncio.wait({connecting, stopped}, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            stopped.cancel()
+            if not connecting.done():  # stopping (nothing to hand back yet) or cancelled
+                connecting.cancel()
+        if not connecting.done() or connecting.cancelled():
+            log.info("flight.stopped_while_connecting")
+            return
+        try:
+            connecting.result()
         except (TimeoutError, AutopilotError) as exc:
             log.error("flight.connect_failed", error=str(exc) or "timeout")
             raise

@@ -11,7 +11,8 @@
   pinged, so systemd restarts a daemon that is truly stuck.
 * Shutdown is graceful, then forced: every task sees :attr:`TaskContext.stopping` set and gets
   ``graceful_s`` to return; whatever is left is cancelled and awaited for the rest of
-  ``shutdown_s``.
+  ``shutdown_s``. Tasks declared ``cancel_on_stop`` (readers and senders with nothing to finish)
+  are cancelled at once instead, so a stop takes no longer than the tasks that need the grace.
 * Every step of a task (each resumption until it suspends again) is metered on a CPU clock
   (``time.thread_time``: CPU seconds of the event-loop thread), so :meth:`Supervisor.cpu_seconds`
   says what each task costs. Work a task hands to other threads or tasks is not counted.
@@ -118,6 +119,8 @@ class TaskSpec:
     stall_timeout_s: float | None = None
     #: A task that returns on its own is fine (e.g. a one-shot), unless ``must_run`` is set.
     must_run: bool = True
+    #: Its cancellation is its clean stop (it only waits for input or sends): no grace period.
+    cancel_on_stop: bool = False
 
 
 @dataclass
@@ -315,6 +318,10 @@ class Supervisor:
         t0 = self.clock.now()
         alive = [e for e in self._entries.values() if e.task is not None and not e.task.done()]
         log.info("supervisor.stopping", tasks=[e.spec.name for e in alive])
+        for name in reversed(self._order):
+            entry = self._entries[name]
+            if entry.spec.cancel_on_stop and entry.task is not None:
+                entry.task.cancel()
         await _wait_all([e.task for e in alive if e.task is not None], self.graceful_s)
         for name in reversed(self._order):
             task = self._entries[name].task
