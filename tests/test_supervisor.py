@@ -189,6 +189,19 @@ async def test_each_step_of_a_task_is_metered_on_the_cpu_clock() -> None:
     assert spent["idle"] == 0.0
 
 
+async def test_a_tasks_worker_threads_count_as_its_cpu() -> None:
+    clock = VirtualClock()
+
+    async def threaded(ctx: TaskContext) -> None:
+        ctx.worker_cpu = lambda: 0.25  # what its threads report
+        await ctx.stopping.wait()
+
+    sup = Supervisor(clock, cpu_clock=lambda: 0.0)
+    sup.add(TaskSpec("threaded", threaded))
+    await _drive(clock, sup, 0.5)
+    assert sup.cpu_seconds() == {"threaded": 0.25}
+
+
 async def test_metering_passes_cancellation_into_the_task_and_counts_real_cpu() -> None:
     clock = MonotonicClock()
     cleaned_up: list[str] = []

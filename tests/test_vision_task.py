@@ -129,6 +129,17 @@ async def test_publishes_detections_stamped_with_the_frame_time() -> None:
     assert task.counters["detections"] == len(out)
 
 
+async def test_the_worker_threads_cpu_is_counted() -> None:
+    out: list[Detection] = []
+    task = _task(ListSource(_frames(5), period_s=0.05), out)
+    _feed(task, 9.9, 10.5)
+    cpu0 = time.process_time()
+    await asyncio.wait_for(task.run(), 10.0)
+    assert task.counters["frames"] >= 3
+    # each searched 800x600 frame costs the detection thread milliseconds (>= 0.5 ms even on ROIs)
+    assert 0.5e-3 * task.counters["frames"] < task.worker_cpu_s <= time.process_time() - cpu0
+
+
 async def test_drops_frames_instead_of_queueing_when_detection_is_slow() -> None:
     out: list[Detection] = []
     task = _task(ListSource(_frames(30), period_s=0.002), out, slow=True)

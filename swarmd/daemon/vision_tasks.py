@@ -144,6 +144,7 @@ def threaded_camera(camera: CameraTask) -> Callable[[TaskContext], Awaitable[Non
     """A real camera: capture and detection threads (:meth:`CameraTask.run`)."""
 
     async def run(ctx: TaskContext) -> None:
+        ctx.worker_cpu = lambda: camera.worker_cpu_s
         await camera.run()
 
     return run

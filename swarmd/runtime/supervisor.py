@@ -15,7 +15,8 @@
   are cancelled at once instead, so a stop takes no longer than the tasks that need the grace.
 * Every step of a task (each resumption until it suspends again) is metered on a CPU clock
   (``time.thread_time``: CPU seconds of the event-loop thread), so :meth:`Supervisor.cpu_seconds`
-  says what each task costs. Work a task hands to other threads or tasks is not counted.
+  says what each task costs; a task that runs worker threads reports theirs through
+  :attr:`TaskContext.worker_cpu`. Work handed to other tasks or executors is not counted.
 """
 
 from __future__ import annotations
@@ -64,6 +65,8 @@ class TaskContext:
     last_beat: float = 0.0
     log: structlog.typing.FilteringBoundLogger = field(default_factory=lambda: log)
     cpu_s: float = 0.0  # CPU seconds of the task's steps so far, over all its runs
+    #: set by a task that runs worker threads: their CPU seconds so far, counted as the task's
+    worker_cpu: Callable[[], float] | None = None
 
     def beat(self) -> None:
         """Record progress (tasks with a stall timeout must call this regularly)."""
@@ -182,8 +185,12 @@ class Supervisor:
         return self._entries[name].state
 
     def cpu_seconds(self) -> dict[str, float]:
-        """CPU seconds each task's steps have taken so far (by declaration order)."""
-        return {name: self._entries[name].ctx.cpu_s for name in self._order}
+        """CPU seconds each task has taken so far, its worker threads included (declaration order)."""
+        out = {}
+        for name in self._order:
+            ctx = self._entries[name].ctx
+            out[name] = ctx.cpu_s + (ctx.worker_cpu() if ctx.worker_cpu is not None else 0.0)
+        return out
 
     @property
     def healthy(self) -> bool:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import threading
+import time
 from collections import Counter
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
@@ -240,6 +241,8 @@ class CameraTask:
         self.sync_wait_s = sync_wait_s
         self.peer_yaw = peer_yaw
         self.counters: Counter[str] = Counter()
+        # CPU seconds of the capture / detection threads so far (each written by its thread only)
+        self._thread_cpu_s = [0.0, 0.0]
         self._mailbox = _Mailbox()
         self._hints: list[tuple[float, float, float]] = []
         self._hints_lock = threading.Lock()
@@ -308,10 +311,17 @@ class CameraTask:
 
     # -- worker threads -----------------------------------------------------------------------
 
+    @property
+    def worker_cpu_s(self) -> float:
+        """CPU seconds the capture and detection threads have used (all runs)."""
+        return sum(self._thread_cpu_s)
+
     def _capture_loop(self, loop: asyncio.AbstractEventLoop, stop: threading.Event) -> None:
+        base, t0 = self._thread_cpu_s[0], time.thread_time()
         try:
             while not stop.is_set():
                 frame = self.source.read()
+                self._thread_cpu_s[0] = base + time.thread_time() - t0
                 if frame is None:
                     break
                 self._mailbox.put(frame)
@@ -321,6 +331,7 @@ class CameraTask:
             self._mailbox.close()
 
     def _detect_loop(self, loop: asyncio.AbstractEventLoop, stop: threading.Event) -> None:
+        base, t0 = self._thread_cpu_s[1], time.thread_time()
         try:
             while not stop.is_set():
                 frame = self._mailbox.take()
@@ -329,6 +340,7 @@ class CameraTask:
                 with self._hints_lock:
                     hints = list(self._hints)
                 markers = self.processor.process(frame.image, hints)
+                self._thread_cpu_s[1] = base + time.thread_time() - t0
                 loop.call_soon_threadsafe(self._results.put_nowait, (frame, markers))
         except BaseException as exc:
             loop.call_soon_threadsafe(self._results.put_nowait, exc)
