@@ -21,7 +21,7 @@ from swarmd.daemon.state import DroneState, FrameOffset, OperatorAck, OperatorRe
 from swarmd.flight.phases import Event, Phase
 from swarmd.runtime.clock import VirtualClock, ticks
 from swarmd.runtime.datums import VioSample
-from swarmd.runtime.supervisor import TaskContext
+from swarmd.runtime.supervisor import Supervisor, TaskContext, TaskSpec
 from swarmd.sim.autopilot import SimAutopilot
 from swarmd.sim.vehicle import VehicleModel
 
@@ -167,3 +167,27 @@ async def test_failsafe_refuses_all_but_land(rig: Rig) -> None:
     assert "only land is accepted" in ack.reason
     ack = await rig.command("land", 4)
     assert ack.accepted
+
+
+class _SilentPx4(SimAutopilot):
+    """PX4 that never answers the connection."""
+
+    async def connect(self) -> None:
+        await asyncio.get_running_loop().create_future()
+
+
+async def test_a_stop_while_connecting_to_px4_does_not_wait_for_the_grace(
+    cfg: SwarmConfig,
+) -> None:
+    clock = VirtualClock()
+    state = DroneState(0, cfg.n_drones)
+    autopilot = _SilentPx4(VehicleModel(start_ned=(0.0, 0.0, 0.0)), clock)
+    flight = FlightTask(cfg, state, autopilot, asyncio.Queue())
+    sup = Supervisor(clock, graceful_s=1.0, shutdown_s=2.0)
+    sup.add(TaskSpec("flight", flight.run))
+    runner = asyncio.create_task(sup.run())
+    await clock.run_until(1.0)  # connect_timeout_s is longer: still connecting
+    sup.request_stop()
+    await clock.run_until(1.1)
+    assert runner.done() and runner.result() == 0  # stopped within one supervisor check
+    assert sup.faults == []

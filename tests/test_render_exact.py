@@ -52,6 +52,14 @@ def test_kept_ray_windows_equal_fresh_rays() -> None:
     for x0, y0, x1, y1, ss in boxes:
         fresh = FISHEYE.rays(_subpixel_grid(x0, y0, x1, y1, ss))
         np.testing.assert_array_equal(grid_rays(x0, y0, x1, y1, ss), fresh)
+    assert len(grid_rays._kept) == 2
+
+
+def test_no_kept_windows_means_none_kept() -> None:
+    grid_rays = _GridRays(FISHEYE, windows=0)
+    for x in range(0, 200, 50):
+        grid_rays(x, 100, x + 20, 120, 2)
+    assert grid_rays._kept == []
 
 
 def test_frames_do_not_depend_on_earlier_frames() -> None:

@@ -164,24 +164,14 @@ class FlightTask:
     async def run(self, ctx: TaskContext) -> None:
         self.clock = ctx.clock
         fcfg = self.cfg.flight
-        connecting = asyncio.ensure_future(
-            wait_for(ctx.clock, self.autopilot.connect(), fcfg.connect_timeout_s)
-        )
-        stopped = asyncio.ensure_future(ctx.stopping.wait())
+        ctx.cancel_on_stop = True  # nothing to hand back before PX4 answers: a stop cancels this
         try:
-            await asyncio.wait({connecting, stopped}, return_when=asyncio.FIRST_COMPLETED)
-        finally:
-            stopped.cancel()
-            if not connecting.done():  # stopping (nothing to hand back yet) or cancelled
-                connecting.cancel()
-        if not connecting.done() or connecting.cancelled():
-            log.info("flight.stopped_while_connecting")
-            return
-        try:
-            connecting.result()
+            await wait_for(ctx.clock, self.autopilot.connect(), fcfg.connect_timeout_s)
         except (TimeoutError, AutopilotError) as exc:
             log.error("flight.connect_failed", error=str(exc) or "timeout")
             raise
+        finally:
+            ctx.cancel_on_stop = False
         log.info("flight.connected")
         self._publish_phase(ctx.clock.now())
         period = 1.0 / fcfg.setpoint_rate_hz

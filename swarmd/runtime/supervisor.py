@@ -65,6 +65,9 @@ class TaskContext:
     last_beat: float = 0.0
     log: structlog.typing.FilteringBoundLogger = field(default_factory=lambda: log)
     cpu_s: float = 0.0  # CPU seconds of the task's steps so far, over all its runs
+    #: at shutdown, cancel at once instead of granting the grace period; starts as the spec's
+    #: ``cancel_on_stop``, a task may set it while it has nothing to finish (e.g. connecting)
+    cancel_on_stop: bool = False
     #: set by a task that runs worker threads: their CPU seconds so far, counted as the task's
     worker_cpu: Callable[[], float] | None = None
 
@@ -246,6 +249,7 @@ class Supervisor:
 
     def _start(self, entry: _Entry) -> None:
         entry.ctx.last_beat = self.clock.now()
+        entry.ctx.cancel_on_stop = entry.spec.cancel_on_stop
         entry.state = TaskState.RUNNING
         entry.task = asyncio.create_task(self._wrap(entry), name=entry.spec.name)
 
@@ -327,7 +331,7 @@ class Supervisor:
         log.info("supervisor.stopping", tasks=[e.spec.name for e in alive])
         for name in reversed(self._order):
             entry = self._entries[name]
-            if entry.spec.cancel_on_stop and entry.task is not None:
+            if entry.ctx.cancel_on_stop and entry.task is not None:
                 entry.task.cancel()
         await _wait_all([e.task for e in alive if e.task is not None], self.graceful_s)
         for name in reversed(self._order):

@@ -147,7 +147,7 @@ class _GridRays:
             win = _RayWindow(ss, wx0, wy0, wx1, wy1, rays)
         if win.rays.shape[0] * win.rays.shape[1] <= _KEPT_MAX_SUBPX:
             self._kept.append(win)
-            del self._kept[: -self._windows]
+            del self._kept[: max(0, len(self._kept) - self._windows)]
         box = win.rays[
             (y0 - win.y0) * ss : (y1 - win.y0) * ss, (x0 - win.x0) * ss : (x1 - win.x0) * ss
         ]
