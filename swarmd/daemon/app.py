@@ -71,8 +71,10 @@ class Daemon:
                 self.notifier.watchdog()
             if now - report_t >= CPU_REPORT_PERIOD_S:
                 cpu = self.supervisor.cpu_seconds()
-                pct = {k: round(100 * (v - report_cpu.get(k, 0.0)) / (now - report_t), 2)
-                       for k, v in cpu.items()}  # fmt: skip
+                span = now - report_t
+                pct = {
+                    k: round(100 * (v - report_cpu.get(k, 0.0)) / span, 2) for k, v in cpu.items()
+                }
                 log.info("daemon.cpu", total_pct=round(sum(pct.values()), 2), tasks_pct=pct)
                 report_t, report_cpu = now, cpu
 
