@@ -57,6 +57,7 @@ from swarmd.runtime.datums import Detection, PeerReport, RangeSample, VioSample
 from swarmd.runtime.supervisor import TaskContext, TaskSpec
 from swarmd.servo.pointing import PointingController
 from swarmd.servo.task import ServoDevice, ServoTask
+from swarmd.vision import detect
 from swarmd.vision.task import CameraTask, FrameSource, PushFrameSource, camera_task_from_config
 
 log = structlog.get_logger(__name__)
@@ -159,6 +160,7 @@ def prepare_kernels(n_drones: int) -> None:
     ``n_drones`` will run: seconds when cold, so never on the event loop in flight."""
     estimation.prepare()
     planning.prepare(n_drones)
+    detect.prepare()
 
 
 def build_drone(

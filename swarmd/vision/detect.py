@@ -24,9 +24,9 @@ import cv2
 import numpy as np
 from numpy.typing import NDArray
 
+from swarmd.jit import jit
 from swarmd.vision.camera import CameraModel
 from swarmd.vision.markers import NEXT_CORNER as _NEXT
-from swarmd.vision.markers import PREV_CORNER as _PREV
 from swarmd.vision.markers import aruco_dictionary, marker_corners_mk
 
 Array = NDArray[np.float64]
@@ -170,58 +170,147 @@ _ACROSS_MID = (_ACROSS[:-1] + _ACROSS[1:]) / 2
 
 
 def _refine_once(gray: NDArray[np.uint8], c: Array, cells: int) -> Array:
-    """One edge-fit pass over ``(N, 4, 2)`` corners."""
-    ends = c[:, _NEXT]  # side i runs from corner i to corner i + 1
-    vec = ends - c
-    length = np.linalg.norm(vec, axis=2)  # (N, 4)
-    cell = length.mean(axis=1) / cells  # (N,)
-    usable = (cell >= 1.0) & (length.min(axis=1) > 1e-6)
-    along = vec / np.maximum(length, 1e-9)[..., None]
-    normal = np.stack([along[..., 1], -along[..., 0]], axis=-1)
-    outward = np.sum(normal * (c - c.mean(axis=1, keepdims=True)), axis=2) < 0
-    normal[outward] *= -1.0
-    base = c[:, :, None, :] + _ALONG[None, None, :, None] * vec[:, :, None, :]  # (N, 4, K, 2)
-    offs = _ACROSS[None, :] * cell[:, None]  # (N, M)
-    pts = base[:, :, :, None, :] + offs[:, None, None, :, None] * normal[:, :, None, None, :]
-    n_rows = pts.shape[0] * 4 * _ALONG.size
-    prof = cv2.remap(
-        gray,
-        pts[..., 0].reshape(n_rows, -1).astype(np.float32),
-        pts[..., 1].reshape(n_rows, -1).astype(np.float32),
-        cv2.INTER_LINEAR,
-        borderMode=cv2.BORDER_REPLICATE,
-    ).astype(np.float64)
-    grad = np.clip(np.diff(prof, axis=1), 0.0, None).reshape(*base.shape[:3], -1)
-    weight = grad.sum(axis=3)  # (N, 4, K)
-    ok = weight > 1e-6
-    count = ok.sum(axis=2)  # (N, 4)
-    usable &= count.min(axis=1) >= 3
-    shift = np.sum(grad * _ACROSS_MID, axis=3) / np.maximum(weight, 1e-12) * cell[:, None, None]
-    edge = base + shift[..., None] * normal[:, :, None, :]  # points on the four edges
-    w = ok.astype(np.float64)[..., None]
-    mean = np.sum(edge * w, axis=2) / np.maximum(count, 1)[..., None]  # (N, 4, 2)
-    dev = (edge - mean[:, :, None, :]) * w
-    sxx = np.sum(dev[..., 0] ** 2, axis=2)
-    syy = np.sum(dev[..., 1] ** 2, axis=2)
-    sxy = np.sum(dev[..., 0] * dev[..., 1], axis=2)
-    angle = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)  # principal direction of each side
-    direction = np.stack([np.cos(angle), np.sin(angle)], axis=-1)
-    # corner i = intersection of side i-1 (p1 + s d1) and side i (p2 + u d2), Cramer's rule
-    p1, d1 = mean[:, _PREV], direction[:, _PREV]
-    p2, d2 = mean, direction
-    det = d2[..., 0] * d1[..., 1] - d1[..., 0] * d2[..., 1]
-    rhs = p2 - p1
-    s = (d2[..., 0] * rhs[..., 1] - d2[..., 1] * rhs[..., 0]) / np.where(
-        np.abs(det) < 1e-6, 1.0, det
-    )
-    corner = p1 + s[..., None] * d1
-    accept = (
-        usable[:, None]
-        & (np.abs(det) >= 1e-6)
-        & (np.linalg.norm(corner - c, axis=2) <= 0.5 * cell[:, None])
-    )
-    out: Array = np.where(accept[..., None], corner, c)
+    """One edge-fit pass over ``(N, 4, 2)`` corners: sample points (kernel), the intensity
+    profiles across the edges (``cv2.remap``, bilinear), the line fits (kernel)."""
+    n, k, m = c.shape[0], _ALONG.size, _ACROSS.size
+    map_x = np.empty((n * 4 * k, m), np.float32)
+    map_y = np.empty((n * 4 * k, m), np.float32)
+    base = np.empty((n, 4, k, 2))
+    normal = np.empty((n, 4, 2))
+    cell = np.empty(n)
+    usable = np.empty(n, np.bool_)
+    _edge_sample_points(c, float(cells), _ALONG, _ACROSS, map_x, map_y, base, normal, cell, usable)
+    prof = cv2.remap(gray, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    out = np.empty_like(c)
+    _fit_corners(np.asarray(prof, np.uint8), c, base, normal, cell, usable, _ACROSS_MID, out)
     return out
+
+
+@jit
+def _edge_sample_points(
+    c: Array,
+    cells: float,
+    along: Array,
+    across: Array,
+    map_x: NDArray[np.float32],
+    map_y: NDArray[np.float32],
+    base: Array,
+    normal: Array,
+    cell: Array,
+    usable: NDArray[np.bool_],
+) -> None:
+    """Where to sample each side's edge profile. Side ``i`` runs from corner ``i`` to ``i + 1``
+    (length ``L``); cell ``= mean(L) / cells``; ``n`` is its unit normal pointing away from the
+    corners' centroid. ``base[q, i, a] = c_i + along[a] (c_{i+1} - c_i)``; profile row
+    ``(q, i, a)`` samples ``base + across[b] cell n`` (into ``map_x``/``map_y``)."""
+    n_along, n_across = along.shape[0], across.shape[0]
+    for q in range(c.shape[0]):
+        mx = (c[q, 0, 0] + c[q, 1, 0] + c[q, 2, 0] + c[q, 3, 0]) / 4.0
+        my = (c[q, 0, 1] + c[q, 1, 1] + c[q, 2, 1] + c[q, 3, 1]) / 4.0
+        total, shortest = 0.0, np.inf
+        for i in range(4):
+            vx, vy = c[q, (i + 1) % 4, 0] - c[q, i, 0], c[q, (i + 1) % 4, 1] - c[q, i, 1]
+            length = math.sqrt(vx * vx + vy * vy)
+            total += length
+            shortest = min(shortest, length)
+            d = max(length, 1e-9)
+            nx, ny = vy / d, -vx / d
+            if nx * (c[q, i, 0] - mx) + ny * (c[q, i, 1] - my) < 0.0:
+                nx, ny = -nx, -ny
+            normal[q, i, 0], normal[q, i, 1] = nx, ny
+        cell[q] = total / 4.0 / cells
+        usable[q] = cell[q] >= 1.0 and shortest > 1e-6
+        for i in range(4):
+            vx, vy = c[q, (i + 1) % 4, 0] - c[q, i, 0], c[q, (i + 1) % 4, 1] - c[q, i, 1]
+            nx, ny = normal[q, i, 0], normal[q, i, 1]
+            for a in range(n_along):
+                bx = c[q, i, 0] + along[a] * vx
+                by = c[q, i, 1] + along[a] * vy
+                base[q, i, a, 0], base[q, i, a, 1] = bx, by
+                row = (q * 4 + i) * n_along + a
+                for b in range(n_across):
+                    off = across[b] * cell[q]
+                    map_x[row, b] = bx + off * nx
+                    map_y[row, b] = by + off * ny
+
+
+@jit
+def _fit_corners(
+    prof: NDArray[np.uint8],
+    c: Array,
+    base: Array,
+    normal: Array,
+    cell: Array,
+    usable: NDArray[np.bool_],
+    across_mid: Array,
+    out: Array,
+) -> None:
+    """Corners from the edge profiles of :func:`_edge_sample_points`.
+
+    Along each profile the edge is the centroid of the positive intensity steps
+    ``g_b = max(0, p_{b+1} - p_b)`` at the steps' mid offsets: ``s = sum g_b across_mid_b /
+    sum g_b`` cells along ``n`` from the base point (profiles without a step are skipped; a
+    marker needs >= 3 per side). A line is fitted through each side's edge points (their mean
+    and principal direction ``0.5 atan2(2 Sxy, Sxx - Syy)``), and corner ``i`` is where the
+    lines of sides ``i - 1`` and ``i`` cross; it is kept only if it moves by <= half a cell."""
+    n_along, n_steps = base.shape[2], across_mid.shape[0]
+    mean = np.empty((4, 2))
+    direction = np.empty((4, 2))
+    edge = np.empty((n_along, 2))
+    ok = np.empty(n_along, np.bool_)
+    for q in range(c.shape[0]):
+        good = usable[q]
+        for i in range(4):
+            count = 0
+            sx, sy = 0.0, 0.0
+            for a in range(n_along):
+                row = (q * 4 + i) * n_along + a
+                weight, moment = 0.0, 0.0
+                for b in range(n_steps):
+                    g = max(float(prof[row, b + 1]) - float(prof[row, b]), 0.0)
+                    weight += g
+                    moment += g * across_mid[b]
+                ok[a] = weight > 1e-6
+                shift = moment / max(weight, 1e-12) * cell[q]
+                edge[a, 0] = base[q, i, a, 0] + shift * normal[q, i, 0]
+                edge[a, 1] = base[q, i, a, 1] + shift * normal[q, i, 1]
+                if ok[a]:
+                    count += 1
+                    sx += edge[a, 0]
+                    sy += edge[a, 1]
+            if count < 3:
+                good = False
+            mean[i, 0], mean[i, 1] = sx / max(count, 1), sy / max(count, 1)
+            sxx, syy, sxy = 0.0, 0.0, 0.0
+            for a in range(n_along):
+                if ok[a]:
+                    dx, dy = edge[a, 0] - mean[i, 0], edge[a, 1] - mean[i, 1]
+                    sxx += dx * dx
+                    syy += dy * dy
+                    sxy += dx * dy
+            angle = 0.5 * math.atan2(2.0 * sxy, sxx - syy)
+            direction[i, 0], direction[i, 1] = math.cos(angle), math.sin(angle)
+        for i in range(4):
+            out[q, i, 0], out[q, i, 1] = c[q, i, 0], c[q, i, 1]
+            if not good:
+                continue
+            p = (i + 3) % 4  # corner i = side p (p1 + s d1) crossing side i (p2 + u d2)
+            d1x, d1y, d2x, d2y = direction[p, 0], direction[p, 1], direction[i, 0], direction[i, 1]
+            det = d2x * d1y - d1x * d2y
+            if abs(det) < 1e-6:
+                continue
+            rx, ry = mean[i, 0] - mean[p, 0], mean[i, 1] - mean[p, 1]
+            s = (d2x * ry - d2y * rx) / det
+            x, y = mean[p, 0] + s * d1x, mean[p, 1] + s * d1y
+            if math.hypot(x - c[q, i, 0], y - c[q, i, 1]) <= 0.5 * cell[q]:
+                out[q, i, 0], out[q, i, 1] = x, y
+
+
+def prepare() -> None:
+    """Compile the corner-refinement kernels now (or load them from the disk cache)."""
+    gray = np.zeros((32, 32), np.uint8)
+    gray[8:24, 8:24] = 255
+    refine_corners(gray, np.array([[8.0, 8.0], [24.0, 8.0], [24.0, 24.0], [8.0, 24.0]]))
 
 
 def _detector_parameters() -> cv2.aruco.DetectorParameters:
