@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 
+import cv2
 import structlog
 
 from swarmd.config import SwarmConfig
@@ -25,6 +26,7 @@ CRITICAL_TASKS = frozenset({"vio", "estimator", "controller", "planner"})
 async def run_daemon(cfg: SwarmConfig, index: int, key: bytes, clock: Clock | None = None) -> int:
     """Open the drivers, build the tasks, run until signalled; returns the exit code."""
     clock = clock or MonotonicClock()
+    cv2.setNumThreads(cfg.vision.opencv_threads)
     await asyncio.to_thread(prepare_kernels, cfg.n_drones)
     opened = await open_ports(cfg, index, clock)
     runtime = build_drone(cfg, index, opened.ports, clock, key=key)

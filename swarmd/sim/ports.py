@@ -7,6 +7,7 @@ the flight ones.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from collections.abc import AsyncIterator
@@ -16,6 +17,7 @@ from swarmd.daemon.ports import CameraFrame, RawRange
 from swarmd.runtime.clock import Clock, ticks
 from swarmd.runtime.datums import VioSample
 from swarmd.servo.simulated import SimulatedServo
+from swarmd.sim.render_worker import RendererFactory, RenderPool
 from swarmd.sim.world import World
 from swarmd.vio import monitor_from_config
 from swarmd.vio.monitor import OdometryReading
@@ -97,9 +99,11 @@ class SimCamera:
     Each frame is exposed at the tick from the world's truth and the servo's true shaft angle,
     then delivered ``capture_latency_s`` later, like a real camera. ``geometric`` frames carry
     the markers measured from projected, noisy corners through the real PnP path; ``rendered``
-    frames carry the image (the daemon's detector searches it). ``blind`` blacks the camera out
-    (fault injection): frames keep coming, empty. ``cpu_s``: CPU seconds spent projecting or
-    rendering so far (the simulator's cost, not the daemon's).
+    frames carry the image (the daemon's detector searches it). With a :attr:`pool`, frames
+    render in a worker process through the latency while the clock runs on (the same frames).
+    ``blind`` blacks the camera out (fault injection): frames keep coming, empty. ``cpu_s``: CPU
+    seconds spent projecting or rendering so far (the simulator's cost, not the daemon's), of
+    which ``pool_cpu_s`` in the pool.
     """
 
     def __init__(
@@ -120,6 +124,8 @@ class SimCamera:
         self._next: float | None = None
         self.blind = False
         self.cpu_s = 0.0
+        self.pool_cpu_s = 0.0
+        self.pool: RenderPool | None = None
         self.hidden: set[int] = set()  # marker ids no camera sees (fault injection)
         model = CameraModel.from_config(d.camera)
         mount = CameraMount.from_config(d.camera)
@@ -129,10 +135,11 @@ class SimCamera:
             body_radius_m=cfg.vision.body_radius_m, pixel_sigma_px=cfg.sim.pixel_sigma_px,
             min_marker_px=cfg.sim.min_marker_px, seed=seed,
         )  # fmt: skip
-        self._renderer = None
+        self._renderer: RenderedCamera | None = None
+        self.renderer_factory: RendererFactory | None = None  # built where it renders
         if mode == "rendered":
-            self._renderer = RenderedCamera(
-                model, mount, marker_size_m=cfg.vision.marker_size_m,
+            self.renderer_factory = functools.partial(
+                RenderedCamera, model, mount, marker_size_m=cfg.vision.marker_size_m,
                 body_radius_m=cfg.vision.body_radius_m, dictionary=cfg.vision.dictionary, seed=seed,
             )  # fmt: skip
         self._markers = [d.marker_id for d in cfg.drones]
@@ -161,10 +168,21 @@ class SimCamera:
         me = next(p for p in poses if p.marker_id == self._markers[self.i])
         self.servo.advance(self.world.t)
         angle = self.servo.camera_angle_rad(ticks_ccw_from_above=self._ccw)
-        if self._renderer is not None:
+        if self.renderer_factory is None:
+            frame = CameraFrame(t, markers=tuple(self._geometric.observe(me, angle, poses)))
+        elif self.pool is None:
+            if self._renderer is None:
+                self._renderer = self.renderer_factory()
             frame = CameraFrame(t, image=self._renderer.render(me, angle, poses))
         else:
-            frame = CameraFrame(t, markers=tuple(self._geometric.observe(me, angle, poses)))
+            self.pool.submit(self.i, me, angle, poses)
+            self.cpu_s += time.thread_time() - cpu0
+            await self.clock.sleep(self._latency)
+            cpu0 = time.thread_time()
+            image, pool_cpu = self.pool.result(self.i)  # waits only if it is still rendering
+            self.pool_cpu_s += pool_cpu
+            self.cpu_s += pool_cpu + time.thread_time() - cpu0
+            return CameraFrame(t, image=image)
         self.cpu_s += time.thread_time() - cpu0
         await self.clock.sleep(self._latency)
         return frame

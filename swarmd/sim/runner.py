@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal, Protocol
 
+import cv2
 import numpy as np
 import structlog
 from numpy.typing import NDArray
@@ -46,6 +47,7 @@ from swarmd.sim.autopilot import SimAutopilot
 from swarmd.sim.metrics import FlightMetrics, TruthHistory
 from swarmd.sim.ports import SimCamera, SimRadio, SimRanging, SimVio
 from swarmd.sim.recording import FlightRecorder
+from swarmd.sim.render_worker import RenderPool
 from swarmd.sim.world import World
 
 log = structlog.get_logger(__name__)
@@ -81,6 +83,8 @@ class SimOptions:
     log_path: Path | None = None
     max_sim_s: float = 900.0
     faults: tuple[FaultInjection, ...] = ()
+    #: processes rendering frames (rendered camera) while the loop runs; 0 = in this process
+    render_workers: int = 1
 
 
 def configure(cfg: SwarmConfig, opts: SimOptions) -> SwarmConfig:
@@ -177,6 +181,7 @@ class Simulation:
         self.mission_log: list[str] = []
         self.hooks: list[Callable[[float], None]] = []  # fault injection, called every world step
         self.trace = FlightTrace() if trace else None
+        self.render_pool: RenderPool | None = None
         self.drone_clocks: dict[int, Clock] = {}
         self.daemon_tasks: list[asyncio.Task[int]] = []
         self.killed: set[int] = set()
@@ -362,8 +367,28 @@ class Simulation:
     # -- running ---------------------------------------------------------------------------------
     async def run(self) -> SimReport:
         prepare_kernels(self.cfg.n_drones)  # once per machine (disk cache): not the sim's speed
+        cv2.setNumThreads(self.cfg.vision.opencv_threads)  # as in flight
         wall0 = time.perf_counter()
         self.drones = [await self._build_drone(i) for i in range(self.cfg.n_drones)]
+        cameras = {d.index: d.camera for d in self.drones if d.camera is not None}
+        factories = {i: c.renderer_factory for i, c in cameras.items() if c.renderer_factory}
+        if factories and self.opts.render_workers > 0:
+            cam = self.cfg.drone(0).camera
+            self.render_pool = RenderPool(
+                factories,
+                (cam.height_px, cam.width_px),
+                self.opts.render_workers,
+                opencv_threads=self.cfg.vision.opencv_threads,
+            )
+            for i in factories:
+                cameras[i].pool = self.render_pool
+        try:
+            return await self._run(wall0)
+        finally:
+            if self.render_pool is not None:
+                self.render_pool.close()
+
+    async def _run(self, wall0: float) -> SimReport:
         if self.opts.log_path is not None:
             self.recorder = FlightRecorder(self.opts.log_path)
             self.recorder.write(
@@ -418,6 +443,8 @@ class Simulation:
         for d in self.drones:
             for name, cpu in d.daemon.supervisor.cpu_seconds().items():
                 task_cpu[name] = task_cpu.get(name, 0.0) + cpu
+            if d.camera is not None:  # its frames rendered in the pool count for the camera task
+                task_cpu["camera"] = task_cpu.get("camera", 0.0) + d.camera.pool_cpu_s
         return SimReport(
             metrics=self.metrics.summary(),
             sim_seconds=self.clock.now(),

@@ -41,7 +41,11 @@ class CameraConfig(Section):
     gain: float | None = Field(None, description="manual gain (driver units), None = auto")
     fps: float = Field(30.0, gt=0, le=240)
     capture_latency_s: float = Field(
-        0.0, ge=0, le=0.5, description="mid-exposure to frame-grab delay, subtracted from stamps, s"
+        0.02,
+        ge=0,
+        le=0.5,
+        description="mid-exposure to frame-grab delay, subtracted from stamps (a 30 fps USB "
+        "camera: half the exposure, the readout and the transfer, ~20 ms; measure yours), s",
     )
 
     @model_validator(mode="after")
@@ -112,11 +116,21 @@ class VisionConfig(Section):
     sync_wait_s: float = Field(
         0.03, ge=0, description="wait this long for servo/attitude samples newer than a frame, s"
     )
+    opencv_threads: int = Field(
+        1,
+        ge=0,
+        le=64,
+        description="OpenCV's worker threads (process-wide); 0 or 1 = none: detection runs on "
+        "its own thread only (two threads cut a full-frame search by 16 % for 65 % more CPU)",
+    )
     roi_full_frame_every: int = Field(
         10, ge=1, description="ROI search around predictions, full-frame search every N frames"
     )
     roi_margin: float = Field(
-        2.0, gt=0, description="ROI half-size as a multiple of the predicted drone size in px"
+        1.25,
+        gt=0,
+        description="ROI half-size as a multiple of the predicted drone size in px (simulated "
+        "at 1-2 m/s, 1.25 keeps as many detections as 2.0 for a quarter less detection CPU)",
     )
     servo_port: str = Field("/dev/ttyUSB1", description="servo bus serial port")
     servo_baud: int = Field(57600, gt=0)

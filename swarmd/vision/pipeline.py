@@ -55,7 +55,7 @@ class DetectionPipeline:
         *,
         min_side_px: float = 6.0,
         full_frame_every: int = 10,
-        roi_margin: float = 2.0,
+        roi_margin: float = 1.25,
         wanted_ids: Collection[int] | None = None,
     ) -> None:
         self.camera = camera
