@@ -55,8 +55,9 @@ def test_a_failed_render_is_a_typed_error_and_the_worker_goes_on() -> None:
     pool = RenderPool({0: _factory(1)}, (600, 800))
     try:
         me, angle, drones = _scene(0)
-        pool.submit(0, me, angle, [me, "not a drone"])  # type: ignore[list-item]
-        with pytest.raises(RenderWorkerError, match="AttributeError"):
+        alien = DronePose(999, drones[1].pos_ned, drones[1].attitude)  # not in DICT_4X4_50
+        pool.submit(0, me, angle, [me, alien])
+        with pytest.raises(RenderWorkerError, match=r"(?s)drone 0's frame failed.*cv2\.error"):
             pool.result(0)
         pool.submit(0, me, angle, drones)
         image, _ = pool.result(0)

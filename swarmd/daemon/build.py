@@ -45,6 +45,7 @@ from swarmd.daemon.vision_tasks import (
     camera_loop,
     detection_publisher,
     feed_histories,
+    feed_roi_hints,
     peer_yaws,
     pointing_source,
     servo_loop,
@@ -316,6 +317,7 @@ def build_drone(
             cfg, index, source, clock, detection_publisher(state, clock), peer_yaw=peer_yaws(state)
         )
         feed_histories(state, rt.camera)
+        feed_roi_hints(state, rt.camera, 1.0 / d.camera.fps)
         if ports.camera is not None:
             vision_specs.append(TaskSpec("camera", camera_loop(ports.camera, rt.camera)))
         else:

@@ -8,11 +8,13 @@ so both cameras of every pair scan each other, as the initialization needs.
 
 Detections: the camera's frames go through :class:`swarmd.vision.task.CameraTask` (in flight its
 capture and detection threads; in simulation :meth:`CameraTask.handle` on the loop), whose servo
-and attitude histories are fed here from the ``servo`` and ``vio`` topics.
+and attitude histories are fed here from the ``servo`` and ``vio`` topics, and its search
+windows from the ``estimate`` topic.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 
 import numpy as np
@@ -23,7 +25,7 @@ from swarmd.daemon.planner_task import nominal_positions_ned
 from swarmd.daemon.ports import CameraPort
 from swarmd.daemon.state import DetectionFrame, DroneState
 from swarmd.runtime.clock import Clock, ticks
-from swarmd.runtime.datums import Detection
+from swarmd.runtime.datums import Detection, RelativeEstimate
 from swarmd.runtime.supervisor import TaskContext
 from swarmd.servo.pointing import PointingController, PointingInput, pointing_input
 from swarmd.servo.task import PointingSource, ServoTask
@@ -130,7 +132,7 @@ def camera_loop(port: CameraPort, camera: CameraTask) -> Callable[[TaskContext],
             frame = await port.next_frame()
             ctx.beat()
             if frame.image is not None:
-                markers = list(camera.processor.process(frame.image))
+                markers = list(camera.processor.process(frame.image, camera.roi_hints()))
             else:
                 markers = list(frame.markers)
             detections = camera.handle(frame.t, markers)
@@ -148,6 +150,22 @@ def threaded_camera(camera: CameraTask) -> Callable[[TaskContext], Awaitable[Non
         await camera.run()
 
     return run
+
+
+def feed_roi_hints(state: DroneState, camera: CameraTask, period_s: float) -> None:
+    """Aim the detector's search windows where the estimate puts the neighbours, at most once
+    per ``period_s`` (a frame): a neighbour coming back into view, after a servo swing say, is
+    searched for in a window instead of the whole frame (the full-frame pass still runs every
+    ``vision.roi_full_frame_every`` frames)."""
+    last = -math.inf
+
+    def hint(est: RelativeEstimate) -> None:
+        nonlocal last
+        if est.t - last >= period_s:
+            last = est.t
+            camera.predict_from(est.rel_pos_ned, est.t)
+
+    state.estimate.subscribe(hint)
 
 
 def feed_histories(state: DroneState, camera: CameraTask) -> None:

@@ -96,7 +96,8 @@ class SimRadio:
 class SimCamera:
     """Drone ``i``'s camera at ``sim.camera_rate_hz`` (a ``CameraPort``).
 
-    Each frame is exposed at the tick from the world's truth and the servo's true shaft angle,
+    Frames are exposed every ``1 / camera_rate_hz`` at phase ``i / N`` of the period (the
+    drones' cameras are not synchronised), from the world's truth and the servo's true shaft angle,
     then delivered ``capture_latency_s`` later, like a real camera. ``geometric`` frames carry
     the markers measured from projected, noisy corners through the real PnP path; ``rendered``
     frames carry the image (the daemon's detector searches it). With a :attr:`pool`, frames
@@ -121,6 +122,7 @@ class SimCamera:
         self._ccw = d.servo.ticks_ccw_from_above
         self._latency = d.camera.capture_latency_s
         self._period = 1.0 / cfg.sim.camera_rate_hz
+        self._phase = self._period * i / world.n  # the drones' cameras are not synchronised
         self._next: float | None = None
         self.blind = False
         self.cpu_s = 0.0
@@ -155,8 +157,9 @@ class SimCamera:
 
     async def next_frame(self) -> CameraFrame:
         now = self.clock.now()
-        if self._next is None or self._next < now:
-            self._next = now
+        if self._next is None or self._next < now:  # the next exposure on this camera's grid
+            k = math.ceil((now - self._phase) / self._period)
+            self._next = self._phase + k * self._period
         await self.clock.sleep_until(self._next)
         t = self._next
         self._next = t + self._period

@@ -6,8 +6,8 @@ long: a thread would hold the loop back instead of overlapping it (measured: slo
 :class:`~swarmd.vision.render.RenderedCamera` lives in one worker and renders its frames in
 order, so the frames -- noise included -- are exactly those rendered in the simulator's process.
 
-Protocol: ``submit(drone, observer, angle, drones)`` sends the scene (a few hundred bytes,
-pickled) down the worker's pipe; the worker renders into the drone's shared-memory frame buffer
+Protocol: ``submit(drone, observer, angle, drones)`` sends the scene (one small array of
+poses) down the worker's pipe; the worker renders into the drone's shared-memory frame buffer
 and answers ``(drone, cpu_s, error)``; :meth:`RenderPool.result` waits for that answer and
 copies the frame out. A drone has at most one frame in flight.
 """
@@ -25,7 +25,9 @@ from multiprocessing.shared_memory import SharedMemory
 
 import cv2
 import numpy as np
+from numpy.typing import NDArray
 
+from swarmd.vision.chain import Attitude
 from swarmd.vision.render import Image, RenderedCamera
 from swarmd.vision.scene import DronePose
 
@@ -56,9 +58,10 @@ def _serve(
                 return
             if request is None:
                 return
-            drone, observer, angle, drones = request
+            drone, angle, rows = request
             cpu0 = time.process_time()
             try:
+                observer, *drones = _decode(rows)
                 image = renderers[drone].render(observer, angle, drones)
                 out = np.ndarray(image.shape, np.uint8, buffer=buffers[drone].buf)
                 out[...] = image
@@ -68,6 +71,25 @@ def _serve(
     finally:
         for shm in buffers.values():
             shm.close()
+
+
+def _encode(drones: Sequence[DronePose]) -> NDArray[np.float64]:
+    """Poses as rows ``(marker_id, north, east, down, roll, pitch, yaw)``: one array pickles in
+    a tenth of the time of the objects."""
+    rows = np.empty((len(drones), 7))
+    for k, d in enumerate(drones):
+        a = d.attitude
+        rows[k, 0] = d.marker_id
+        rows[k, 1:4] = d.pos_ned
+        rows[k, 4:] = (a.roll_rad, a.pitch_rad, a.yaw_rad)
+    return rows
+
+
+def _decode(rows: NDArray[np.float64]) -> list[DronePose]:
+    return [
+        DronePose(int(r[0]), r[1:4].copy(), Attitude(float(r[4]), float(r[5]), float(r[6])))
+        for r in rows
+    ]
 
 
 class RenderPool:
@@ -120,8 +142,9 @@ class RenderPool:
     ) -> None:
         """Start rendering ``drone``'s next frame (see :meth:`RenderedCamera.render`)."""
         w = self._route[drone]
+        rows = _encode([observer, *drones])
         try:
-            self._conns[w].send((drone, observer, angle_rad, list(drones)))
+            self._conns[w].send((drone, angle_rad, rows))
         except OSError as exc:
             raise RenderWorkerError(f"render worker {w} died") from exc
 

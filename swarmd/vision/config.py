@@ -124,7 +124,10 @@ class VisionConfig(Section):
         "its own thread only (two threads cut a full-frame search by 16 % for 65 % more CPU)",
     )
     roi_full_frame_every: int = Field(
-        10, ge=1, description="ROI search around predictions, full-frame search every N frames"
+        20,
+        ge=1,
+        description="search windows around tracked and predicted drones, the whole frame every "
+        "N frames (simulated at 1-2 m/s: 10, 20 and 30 find the same share of detections)",
     )
     roi_margin: float = Field(
         1.25,

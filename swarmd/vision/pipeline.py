@@ -54,7 +54,7 @@ class DetectionPipeline:
         dictionary: str = "DICT_4X4_50",
         *,
         min_side_px: float = 6.0,
-        full_frame_every: int = 10,
+        full_frame_every: int = 20,
         roi_margin: float = 1.25,
         wanted_ids: Collection[int] | None = None,
     ) -> None:

@@ -286,6 +286,11 @@ class CameraTask:
         with self._hints_lock:
             self._hints = list(hints)
 
+    def roi_hints(self) -> list[tuple[float, float, float]]:
+        """The current hints (any thread), for :meth:`FrameProcessor.process`."""
+        with self._hints_lock:
+            return list(self._hints)
+
     def predict_from(self, rel_pos_ned: NDArray[np.float64], t: float) -> int:
         """Set the ROI hints from the estimator's ``x_ij`` rows ``(N, 3)`` (NaN rows and the own
         row are skipped), with the servo angle and attitude at ``t``; returns the hint count.
@@ -337,9 +342,7 @@ class CameraTask:
                 frame = self._mailbox.take()
                 if frame is None:
                     break
-                with self._hints_lock:
-                    hints = list(self._hints)
-                markers = self.processor.process(frame.image, hints)
+                markers = self.processor.process(frame.image, self.roi_hints())
                 self._thread_cpu_s[1] = base + time.thread_time() - t0
                 loop.call_soon_threadsafe(self._results.put_nowait, (frame, markers))
         except BaseException as exc:
