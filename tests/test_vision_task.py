@@ -14,8 +14,10 @@ import numpy as np
 import pytest
 
 from swarmd.config import load_config
+from swarmd.daemon.state import DroneState
+from swarmd.daemon.vision_tasks import feed_roi_hints
 from swarmd.runtime.clock import MonotonicClock, VirtualClock
-from swarmd.runtime.datums import Detection, ServoReading, VioSample
+from swarmd.runtime.datums import Detection, RelativeEstimate, ServoReading, VioSample
 from swarmd.runtime.state import Topic
 from swarmd.vision import (
     Attitude,
@@ -350,6 +352,33 @@ def test_roi_hints_from_the_estimate() -> None:
     assert size == pytest.approx(
         2 * R * CAMERA.fx / float(np.linalg.norm(MOUNT.frd_to_cam(TARGET.pos_ned, 0.0)))
     )
+
+
+def test_the_daemon_aims_the_windows_from_each_estimate_at_most_once_a_frame() -> None:
+    task = CameraTask(
+        ListSource([]),
+        DetectionPipeline(CAMERA, 0.1),
+        _builder(),
+        VirtualClock(),
+        lambda _: None,
+        servo_history=ServoHistory(),
+        attitude_history=AttitudeHistory(),
+        camera=CAMERA,
+    )
+    _feed(task, 9.9, 10.3)
+    state = DroneState(0, 4)
+    feed_roi_hints(state, task, 1.0 / 30.0)
+    ahead = np.array([[0.0, 0.0, 0.0], TARGET.pos_ned, [np.nan] * 3, [np.nan] * 3])
+
+    def estimate(t: float, rel: np.ndarray) -> None:
+        state.estimate.publish(RelativeEstimate(t, "test", rel, (False,) * 4), t)
+
+    estimate(10.0, ahead)
+    assert len(task.roi_hints()) == 1
+    estimate(10.02, np.full((4, 3), np.nan))  # within the frame period: not re-aimed
+    assert len(task.roi_hints()) == 1
+    estimate(10.04, np.full((4, 3), np.nan))  # a frame later: nobody expected in view
+    assert task.roi_hints() == []
 
 
 async def test_topic_publisher_routes_detections_by_peer() -> None:
