@@ -12,19 +12,25 @@ import math
 import time
 from collections.abc import AsyncIterator
 
+import numpy as np
+
 from swarmd.comms.transport import ReceiveQueue
 from swarmd.daemon.ports import CameraFrame, RawRange
 from swarmd.runtime.clock import Clock, ticks
 from swarmd.runtime.datums import VioSample
 from swarmd.servo.simulated import SimulatedServo
-from swarmd.sim.render_worker import RendererFactory, RenderPool
+from swarmd.sim.camera_pool import (
+    CameraPool,
+    FrameFactory,
+    FrameFn,
+    geometric_frames,
+    rendered_frames,
+)
 from swarmd.sim.world import World
 from swarmd.vio import monitor_from_config
 from swarmd.vio.monitor import OdometryReading
 from swarmd.vision.camera import CameraModel
 from swarmd.vision.chain import Attitude, CameraMount
-from swarmd.vision.geometric import GeometricCamera
-from swarmd.vision.render import RenderedCamera
 from swarmd.vision.scene import DronePose
 
 
@@ -101,7 +107,7 @@ class SimCamera:
     then delivered ``capture_latency_s`` later, like a real camera. ``geometric`` frames carry
     the markers measured from projected, noisy corners through the real PnP path; ``rendered``
     frames carry the image (the daemon's detector searches it). With a :attr:`pool`, frames
-    render in a worker process through the latency while the clock runs on (the same frames).
+    are made in a worker process through the latency while the clock runs on (the same frames).
     ``blind`` blacks the camera out (fault injection): frames keep coming, empty. ``cpu_s``: CPU
     seconds spent projecting or rendering so far (the simulator's cost, not the daemon's), of
     which ``pool_cpu_s`` in the pool.
@@ -127,23 +133,26 @@ class SimCamera:
         self.blind = False
         self.cpu_s = 0.0
         self.pool_cpu_s = 0.0
-        self.pool: RenderPool | None = None
+        self.pool: CameraPool | None = None
         self.hidden: set[int] = set()  # marker ids no camera sees (fault injection)
         model = CameraModel.from_config(d.camera)
         mount = CameraMount.from_config(d.camera)
         seed = int(world.camera_rngs[i].integers(2**31))
-        self._geometric = GeometricCamera(
-            model, mount, marker_size_m=cfg.vision.marker_size_m,
-            body_radius_m=cfg.vision.body_radius_m, pixel_sigma_px=cfg.sim.pixel_sigma_px,
-            min_marker_px=cfg.sim.min_marker_px, seed=seed,
+        v = cfg.vision
+        #: the camera model, built where its frames are made (here, or in the pool)
+        self.frame_factory: FrameFactory = (
+            functools.partial(
+                rendered_frames, model, mount, marker_size_m=v.marker_size_m,
+                body_radius_m=v.body_radius_m, dictionary=v.dictionary, seed=seed,
+            )
+            if mode == "rendered"
+            else functools.partial(
+                geometric_frames, model, mount, marker_size_m=v.marker_size_m,
+                body_radius_m=v.body_radius_m, pixel_sigma_px=cfg.sim.pixel_sigma_px,
+                min_marker_px=cfg.sim.min_marker_px, seed=seed,
+            )
         )  # fmt: skip
-        self._renderer: RenderedCamera | None = None
-        self.renderer_factory: RendererFactory | None = None  # built where it renders
-        if mode == "rendered":
-            self.renderer_factory = functools.partial(
-                RenderedCamera, model, mount, marker_size_m=cfg.vision.marker_size_m,
-                body_radius_m=cfg.vision.body_radius_m, dictionary=cfg.vision.dictionary, seed=seed,
-            )  # fmt: skip
+        self._frames: FrameFn | None = None
         self._markers = [d.marker_id for d in cfg.drones]
 
     def poses(self) -> list[DronePose]:
@@ -171,21 +180,20 @@ class SimCamera:
         me = next(p for p in poses if p.marker_id == self._markers[self.i])
         self.servo.advance(self.world.t)
         angle = self.servo.camera_angle_rad(ticks_ccw_from_above=self._ccw)
-        if self.renderer_factory is None:
-            frame = CameraFrame(t, markers=tuple(self._geometric.observe(me, angle, poses)))
-        elif self.pool is None:
-            if self._renderer is None:
-                self._renderer = self.renderer_factory()
-            frame = CameraFrame(t, image=self._renderer.render(me, angle, poses))
+        if self.pool is None:
+            if self._frames is None:
+                self._frames = self.frame_factory()
+            frame = self._frames(me, angle, poses)
+            self.cpu_s += time.thread_time() - cpu0
+            await self.clock.sleep(self._latency)
         else:
             self.pool.submit(self.i, me, angle, poses)
             self.cpu_s += time.thread_time() - cpu0
             await self.clock.sleep(self._latency)
             cpu0 = time.thread_time()
-            image, pool_cpu = self.pool.result(self.i)  # waits only if it is still rendering
+            frame, pool_cpu = self.pool.result(self.i)  # waits only if it is still being made
             self.pool_cpu_s += pool_cpu
             self.cpu_s += pool_cpu + time.thread_time() - cpu0
-            return CameraFrame(t, image=image)
-        self.cpu_s += time.thread_time() - cpu0
-        await self.clock.sleep(self._latency)
-        return frame
+        if isinstance(frame, np.ndarray):
+            return CameraFrame(t, image=frame)
+        return CameraFrame(t, markers=tuple(frame))

@@ -44,10 +44,10 @@ from swarmd.servo.driver import open_servo
 from swarmd.servo.link import SimulatedLink
 from swarmd.servo.simulated import SimulatedServo
 from swarmd.sim.autopilot import SimAutopilot
+from swarmd.sim.camera_pool import CameraPool
 from swarmd.sim.metrics import FlightMetrics, TruthHistory
 from swarmd.sim.ports import SimCamera, SimRadio, SimRanging, SimVio
 from swarmd.sim.recording import FlightRecorder
-from swarmd.sim.render_worker import RenderPool
 from swarmd.sim.world import World
 
 log = structlog.get_logger(__name__)
@@ -83,8 +83,8 @@ class SimOptions:
     log_path: Path | None = None
     max_sim_s: float = 900.0
     faults: tuple[FaultInjection, ...] = ()
-    #: processes rendering frames (rendered camera) while the loop runs; 0 = in this process
-    render_workers: int = 1
+    #: processes making the simulated camera frames while the loop runs; 0 = in this process
+    camera_workers: int = 1
 
 
 def configure(cfg: SwarmConfig, opts: SimOptions) -> SwarmConfig:
@@ -181,7 +181,7 @@ class Simulation:
         self.mission_log: list[str] = []
         self.hooks: list[Callable[[float], None]] = []  # fault injection, called every world step
         self.trace = FlightTrace() if trace else None
-        self.render_pool: RenderPool | None = None
+        self.camera_pool: CameraPool | None = None
         self.drone_clocks: dict[int, Clock] = {}
         self.daemon_tasks: list[asyncio.Task[int]] = []
         self.killed: set[int] = set()
@@ -371,22 +371,23 @@ class Simulation:
         wall0 = time.perf_counter()
         self.drones = [await self._build_drone(i) for i in range(self.cfg.n_drones)]
         cameras = {d.index: d.camera for d in self.drones if d.camera is not None}
-        factories = {i: c.renderer_factory for i, c in cameras.items() if c.renderer_factory}
-        if factories and self.opts.render_workers > 0:
+        if cameras and self.opts.camera_workers > 0:
             cam = self.cfg.drone(0).camera
-            self.render_pool = RenderPool(
-                factories,
-                (cam.height_px, cam.width_px),
-                self.opts.render_workers,
+            self.camera_pool = CameraPool(
+                {i: c.frame_factory for i, c in cameras.items()},
+                self.opts.camera_workers,
+                image_shape=(cam.height_px, cam.width_px)
+                if self.opts.camera == "rendered"
+                else None,
                 opencv_threads=self.cfg.vision.opencv_threads,
             )
-            for i in factories:
-                cameras[i].pool = self.render_pool
+            for c in cameras.values():
+                c.pool = self.camera_pool
         try:
             return await self._run(wall0)
         finally:
-            if self.render_pool is not None:
-                self.render_pool.close()
+            if self.camera_pool is not None:
+                self.camera_pool.close()
 
     async def _run(self, wall0: float) -> SimReport:
         if self.opts.log_path is not None:
@@ -443,7 +444,7 @@ class Simulation:
         for d in self.drones:
             for name, cpu in d.daemon.supervisor.cpu_seconds().items():
                 task_cpu[name] = task_cpu.get(name, 0.0) + cpu
-            if d.camera is not None:  # its frames rendered in the pool count for the camera task
+            if d.camera is not None:  # its frames made in the pool count for the camera task
                 task_cpu["camera"] = task_cpu.get("camera", 0.0) + d.camera.pool_cpu_s
         return SimReport(
             metrics=self.metrics.summary(),

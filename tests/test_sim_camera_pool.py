@@ -1,4 +1,4 @@
-"""Rendered frames from worker processes: the very frames the simulator's process renders."""
+"""Camera frames from worker processes: the very frames the simulator's process makes."""
 
 from __future__ import annotations
 
@@ -10,17 +10,23 @@ import numpy as np
 import pytest
 
 from swarmd.config import load_config
-from swarmd.sim.render_worker import RenderPool, RenderWorkerError
+from swarmd.sim.camera_pool import (
+    CameraPool,
+    CameraPoolError,
+    FrameFn,
+    geometric_frames,
+    rendered_frames,
+)
 from swarmd.sim.runner import SimOptions, run_simulation
-from swarmd.vision import Attitude, CameraModel, CameraMount, DronePose, RenderedCamera
+from swarmd.vision import Attitude, CameraModel, CameraMount, DronePose
 from tests.conftest import REPO
 
 FISHEYE = CameraModel(305.6, 305.6, 400.0, 300.0, distortion=(0.0,) * 4, model="fisheye")
 
 
-def _factory(seed: int) -> functools.partial[RenderedCamera]:
+def _factory(seed: int) -> functools.partial[FrameFn]:
     return functools.partial(
-        RenderedCamera, FISHEYE, CameraMount(), marker_size_m=0.1, body_radius_m=0.12, seed=seed
+        rendered_frames, FISHEYE, CameraMount(), marker_size_m=0.1, body_radius_m=0.12, seed=seed
     )
 
 
@@ -36,15 +42,15 @@ def test_pool_frames_equal_in_process_frames() -> None:
     """Two drones on one worker, answers collected out of order: frame for frame (noise
     included) what each drone's own renderer gives in this process."""
     local = {3: _factory(11)(), 5: _factory(12)()}
-    pool = RenderPool({3: _factory(11), 5: _factory(12)}, (600, 800), workers=1)
+    pool = CameraPool({3: _factory(11), 5: _factory(12)}, image_shape=(600, 800))
     try:
         for k in range(6):
             for i in (3, 5):
                 pool.submit(i, *_scene(k + i))
             for i in (5, 3):
                 image, cpu = pool.result(i)
-                expected = local[i].render(*_scene(k + i))
-                assert image.dtype == np.uint8 and image.shape == (600, 800)
+                expected = local[i](*_scene(k + i))
+                assert isinstance(image, np.ndarray) and image.shape == (600, 800)
                 np.testing.assert_array_equal(image, expected)
                 assert cpu > 0.0
     finally:
@@ -52,22 +58,22 @@ def test_pool_frames_equal_in_process_frames() -> None:
 
 
 def test_a_failed_render_is_a_typed_error_and_the_worker_goes_on() -> None:
-    pool = RenderPool({0: _factory(1)}, (600, 800))
+    pool = CameraPool({0: _factory(1)}, image_shape=(600, 800))
     try:
         me, angle, drones = _scene(0)
         alien = DronePose(999, drones[1].pos_ned, drones[1].attitude)  # not in DICT_4X4_50
         pool.submit(0, me, angle, [me, alien])
-        with pytest.raises(RenderWorkerError, match=r"(?s)drone 0's frame failed.*cv2\.error"):
+        with pytest.raises(CameraPoolError, match=r"(?s)drone 0's frame failed.*cv2\.error"):
             pool.result(0)
         pool.submit(0, me, angle, drones)
         image, _ = pool.result(0)
-        assert image.std() > 5.0  # a real frame
+        assert isinstance(image, np.ndarray) and image.std() > 5.0  # a real frame
     finally:
         pool.close()
 
 
 def test_close_stops_the_workers_and_frees_the_frame_buffers() -> None:
-    pool = RenderPool({0: _factory(1), 1: _factory(2)}, (600, 800), workers=2)
+    pool = CameraPool({0: _factory(1), 1: _factory(2)}, 2, image_shape=(600, 800))
     names = [shm.name for shm in pool._shm.values()]
     procs = list(pool._procs)
     assert len(procs) == 2
@@ -79,7 +85,7 @@ def test_close_stops_the_workers_and_frees_the_frame_buffers() -> None:
 
 
 def test_dead_worker_is_reported() -> None:
-    pool = RenderPool({0: _factory(1)}, (600, 800))
+    pool = CameraPool({0: _factory(1)}, image_shape=(600, 800))
     try:
         pool._procs[0].kill()
         pool._procs[0].join()
@@ -88,17 +94,44 @@ def test_dead_worker_is_reported() -> None:
             pool.submit(0, *_scene(0))
             pool.result(0)
 
-        with pytest.raises(RenderWorkerError, match="died"):
+        with pytest.raises(CameraPoolError, match="died"):
             frame()
     finally:
         pool.close()
 
 
-def test_rendered_simulation_is_the_same_with_and_without_the_pool() -> None:
-    """A short rendered mission: the camera pool changes the speed, not one number."""
+def test_geometric_frames_from_the_pool_equal_in_process_frames() -> None:
+    def factory() -> functools.partial[FrameFn]:
+        return functools.partial(
+            geometric_frames, FISHEYE, CameraMount(), marker_size_m=0.1, body_radius_m=0.12,
+            pixel_sigma_px=0.25, min_marker_px=7.0, seed=4,
+        )  # fmt: skip
+
+    local = factory()()
+    pool = CameraPool({0: factory()})
+    try:
+        for k in range(8):
+            pool.submit(0, *_scene(k))
+            markers, _ = pool.result(0)
+            expected = local(*_scene(k))
+            assert isinstance(markers, list) and len(markers) == len(expected) > 0
+            for got, want in zip(markers, expected, strict=True):
+                assert got.marker_id == want.marker_id
+                np.testing.assert_array_equal(got.corners_px, want.corners_px)
+                np.testing.assert_array_equal(got.position_cam, want.position_cam)
+    finally:
+        pool.close()
+
+
+@pytest.mark.parametrize("camera", ["geometric", "rendered"])
+def test_simulation_is_the_same_with_and_without_the_pool(camera: str) -> None:
+    """A short mission: making the frames in a worker changes the speed, not one number."""
     cfg = load_config(REPO / "configs" / "circle4.toml")
     runs = [
-        run_simulation(cfg, SimOptions(hold_s=1.0, camera="rendered", seed=2, render_workers=w))
+        run_simulation(
+            cfg,
+            SimOptions(hold_s=1.0, camera=camera, seed=2, camera_workers=w),  # type: ignore[arg-type]
+        )
         for w in (0, 1)
     ]
     assert runs[0].completed and runs[1].completed
@@ -107,5 +140,5 @@ def test_rendered_simulation_is_the_same_with_and_without_the_pool() -> None:
     assert a == b
     assert a["detection_fraction"] > 0.3
     assert a["rmse_x"] < 0.05 and a["rmse_y"] < 0.05
-    # the rendering CPU spent in the pool is counted for the camera task
+    # the CPU of the frames made in the pool is counted for the camera task
     assert runs[1].task_cpu_s["camera"] == pytest.approx(runs[0].task_cpu_s["camera"], rel=0.5)
