@@ -2,8 +2,8 @@
 
 Runs the full mission (initialization, take-off, formation, landing) of ``configs/circle4.toml``
 -- or the given config -- with the hold time chosen so that about ``--flight`` seconds are
-simulated, and reports simulated seconds per wall second and per CPU second (the CPU figure is
-what a loaded machine cannot distort), and where the CPU goes: each daemon task's CPU (the
+simulated, and reports simulated seconds per wall second and per CPU second (the simulator's
+process and its camera workers; the CPU figure is what a loaded machine distorts least), and where the CPU goes: each daemon task's CPU (the
 supervisor meters every task step) in ms per drone per simulated second. The simulated drivers
 run inside those tasks; the simulated camera's own share (projection or rendering, and for
 geometric frames the PnP of the markers it reports) is given apart. ``without_camera_model_x``
@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 from typing import Any
@@ -34,6 +35,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true")
 
 
+def _cpu_s() -> float:
+    """CPU seconds of this process and its finished children (the camera pool's workers)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def run(args: argparse.Namespace) -> int:
     configure_logging(fmt="json", level="critical")
     cfg = load_config(args.config)
@@ -42,9 +49,9 @@ def run(args: argparse.Namespace) -> int:
     for camera in cameras:
         # the mission around the hold takes ~24 s; the rest of --flight is spent in formation
         hold = max(1.0, args.flight - 24.0)
-        cpu0, wall0 = time.process_time(), time.perf_counter()
+        cpu0, wall0 = _cpu_s(), time.perf_counter()
         report = run_simulation(cfg, SimOptions(hold_s=hold, camera=camera, seed=0))  # type: ignore[arg-type]
-        cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
+        cpu, wall = _cpu_s() - cpu0, time.perf_counter() - wall0
         per_drone_s = report.sim_seconds * cfg.n_drones
         tasks_ms = {k: 1e3 * v / per_drone_s for k, v in report.task_cpu_s.items()}
         camera_ms = 1e3 * report.camera_model_cpu_s / per_drone_s
