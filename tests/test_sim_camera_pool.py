@@ -140,5 +140,6 @@ def test_simulation_is_the_same_with_and_without_the_pool(camera: str) -> None:
     assert a == b
     assert a["detection_fraction"] > 0.3
     assert a["rmse_x"] < 0.05 and a["rmse_y"] < 0.05
-    # the CPU of the frames made in the pool is counted for the camera task
-    assert runs[1].task_cpu_s["camera"] == pytest.approx(runs[0].task_cpu_s["camera"], rel=0.5)
+    # the CPU of the frames made in the pool is counted for the camera task that waits for them
+    pooled = runs[1]
+    assert pooled.task_cpu_s["camera"] >= pooled.camera_model_cpu_s > 0.0

@@ -331,8 +331,9 @@ async def test_push_source_feeds_the_task_from_a_producer_thread() -> None:
     assert len(out) + source.replaced + task.frames_dropped >= 3
 
 
-def test_roi_hints_from_the_estimate() -> None:
-    task = CameraTask(
+def _predicting_task() -> CameraTask:
+    """A camera task that can predict windows (camera model, servo and attitude histories)."""
+    return CameraTask(
         ListSource([]),
         DetectionPipeline(CAMERA, 0.1),
         _builder(),
@@ -342,6 +343,10 @@ def test_roi_hints_from_the_estimate() -> None:
         attitude_history=AttitudeHistory(),
         camera=CAMERA,
     )
+
+
+def test_roi_hints_from_the_estimate() -> None:
+    task = _predicting_task()
     rel = np.array([[0.0, 0.0, 0.0], TARGET.pos_ned, [np.nan] * 3, [-2.0, 0.0, 0.0]])
     assert task.predict_from(rel, 10.0) == 0  # no servo/attitude yet
     _feed(task, 9.9, 10.1)
@@ -355,16 +360,7 @@ def test_roi_hints_from_the_estimate() -> None:
 
 
 def test_the_daemon_aims_the_windows_from_each_estimate_at_most_once_a_frame() -> None:
-    task = CameraTask(
-        ListSource([]),
-        DetectionPipeline(CAMERA, 0.1),
-        _builder(),
-        VirtualClock(),
-        lambda _: None,
-        servo_history=ServoHistory(),
-        attitude_history=AttitudeHistory(),
-        camera=CAMERA,
-    )
+    task = _predicting_task()
     _feed(task, 9.9, 10.3)
     state = DroneState(0, 4)
     feed_roi_hints(state, task, 1.0 / 30.0)
