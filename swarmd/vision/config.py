@@ -130,10 +130,11 @@ class VisionConfig(Section):
         "N frames (simulated at 1-2 m/s: 10, 20 and 30 find the same share of detections)",
     )
     roi_margin: float = Field(
-        1.25,
+        1.5,
         gt=0,
-        description="ROI half-size as a multiple of the predicted drone size in px (simulated "
-        "at 1-2 m/s, 1.25 keeps as many detections as 2.0 for a quarter less detection CPU)",
+        description="ROI half-size as a multiple of the predicted drone size in px (a window "
+        "around a prediction 0.1 m off finds the drone at 1-3 m: 1.25 92.8 %, 1.5 97.8 %, "
+        "2.0 99.5 %; the smaller, the less CPU)",
     )
     servo_port: str = Field("/dev/ttyUSB1", description="servo bus serial port")
     servo_baud: int = Field(57600, gt=0)

@@ -55,7 +55,7 @@ class DetectionPipeline:
         *,
         min_side_px: float = 6.0,
         full_frame_every: int = 20,
-        roi_margin: float = 1.25,
+        roi_margin: float = 1.5,
         wanted_ids: Collection[int] | None = None,
     ) -> None:
         self.camera = camera
