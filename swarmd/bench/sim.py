@@ -50,7 +50,8 @@ def run(args: argparse.Namespace) -> int:
         # the mission around the hold takes ~24 s; the rest of --flight is spent in formation
         hold = max(1.0, args.flight - 24.0)
         cpu0, wall0 = _cpu_s(), time.perf_counter()
-        report = run_simulation(cfg, SimOptions(hold_s=hold, camera=camera, seed=0))  # type: ignore[arg-type]
+        opts = SimOptions(hold_s=hold, camera=camera, seed=0, camera_workers=1)  # type: ignore[arg-type]
+        report = run_simulation(cfg, opts)
         cpu, wall = _cpu_s() - cpu0, time.perf_counter() - wall0
         per_drone_s = report.sim_seconds * cfg.n_drones
         tasks_ms = {k: 1e3 * v / per_drone_s for k, v in report.task_cpu_s.items()}

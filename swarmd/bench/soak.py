@@ -168,6 +168,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         faults=(faults,),
         max_sim_s=args.minutes * 60.0 + 120.0,
+        camera_workers=1,
     )
     sim = Simulation(cfg, opts)
     wall0, cpu0 = time.perf_counter(), time.process_time()

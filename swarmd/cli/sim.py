@@ -35,6 +35,12 @@ def register(sub: Any) -> None:
     p.add_argument("--no-vision", action="store_true", help="ablation: do not fuse detections")
     p.add_argument("--camera", choices=["geometric", "rendered"], default="geometric")
     p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same result)")
+    p.add_argument(
+        "--camera-workers",
+        type=int,
+        default=1,
+        help="processes making the camera frames beside the simulation (0: in its process)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--log", type=Path, help="record the flight to an MCAP file")
     p.add_argument("--plot", type=Path, help="write figures (PNG) into this folder")
@@ -55,6 +61,7 @@ def _options(args: argparse.Namespace) -> SimOptions:
         camera=args.camera,
         seed=args.seed,
         log_path=args.log,
+        camera_workers=args.camera_workers,
     )
 
 

@@ -83,8 +83,9 @@ class SimOptions:
     log_path: Path | None = None
     max_sim_s: float = 900.0
     faults: tuple[FaultInjection, ...] = ()
-    #: processes making the simulated camera frames while the loop runs; 0 = in this process
-    camera_workers: int = 1
+    #: processes making the simulated camera frames while the loop runs (``swarmd sim``: 1);
+    #: 0 = in this process (no start-up cost: short runs, tests, sweeps)
+    camera_workers: int = 0
 
 
 def configure(cfg: SwarmConfig, opts: SimOptions) -> SwarmConfig:

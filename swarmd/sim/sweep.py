@@ -48,7 +48,6 @@ def _run_trial(args: tuple[dict[str, Any], Trial, SimOptions]) -> tuple[Trial, d
         hold_s=base.hold_s,
         camera=base.camera,
         seed=trial.seed,
-        camera_workers=0,  # the trials already run in a process per core
         **VARIANTS[trial.variant],
     )
     report = run_simulation(cfg, opts)
