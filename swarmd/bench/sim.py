@@ -3,23 +3,25 @@
 Runs the full mission (initialization, take-off, formation, landing) of ``configs/circle4.toml``
 -- or the given config -- with the hold time chosen so that about ``--flight`` seconds are
 simulated, and reports simulated seconds per wall second and per CPU second (the simulator's
-process and its camera workers; the CPU figure is what a loaded machine distorts least), and where the CPU goes: each daemon task's CPU (the
-supervisor meters every task step) in ms per drone per simulated second. The simulated drivers
-run inside those tasks; the simulated camera's own share (projection or rendering, and for
-geometric frames the PnP of the markers it reports) is given apart. ``without_camera_model_x``
-bounds the speed: what it would be if nothing but the daemon tasks ran and the simulated camera
-in them cost nothing (the other simulated drivers -- VIO, UWB, servo -- are still counted).
+process and its camera workers; the CPU figure is what a loaded machine distorts least), and
+where the CPU goes: each daemon task's CPU (the supervisor meters every task step) in ms per
+drone per simulated second. The simulated drivers run inside those tasks; the simulated
+camera's own share (projection or rendering, and for geometric frames the PnP of the markers
+it reports; made in a worker process, counted for the camera task) is given apart.
+``without_camera_model_x`` bounds the speed: what it would be if nothing but the daemon tasks
+ran and the simulated camera in them cost nothing (the other simulated drivers -- VIO, UWB,
+servo -- are still counted).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import os
 import time
 from pathlib import Path
 from typing import Any
 
+from swarmd.bench import cpu_seconds
 from swarmd.config import load_config
 from swarmd.runtime.logging import configure_logging
 from swarmd.sim.runner import SimOptions, run_simulation
@@ -35,12 +37,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true")
 
 
-def _cpu_s() -> float:
-    """CPU seconds of this process and its finished children (the camera pool's workers)."""
-    t = os.times()
-    return t.user + t.system + t.children_user + t.children_system
-
-
 def run(args: argparse.Namespace) -> int:
     configure_logging(fmt="json", level="critical")
     cfg = load_config(args.config)
@@ -49,10 +45,10 @@ def run(args: argparse.Namespace) -> int:
     for camera in cameras:
         # the mission around the hold takes ~24 s; the rest of --flight is spent in formation
         hold = max(1.0, args.flight - 24.0)
-        cpu0, wall0 = _cpu_s(), time.perf_counter()
+        cpu0, wall0 = cpu_seconds(), time.perf_counter()
         opts = SimOptions(hold_s=hold, camera=camera, seed=0, camera_workers=1)  # type: ignore[arg-type]
         report = run_simulation(cfg, opts)
-        cpu, wall = _cpu_s() - cpu0, time.perf_counter() - wall0
+        cpu, wall = cpu_seconds() - cpu0, time.perf_counter() - wall0
         per_drone_s = report.sim_seconds * cfg.n_drones
         tasks_ms = {k: 1e3 * v / per_drone_s for k, v in report.task_cpu_s.items()}
         camera_ms = 1e3 * report.camera_model_cpu_s / per_drone_s

@@ -22,6 +22,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from swarmd.bench import cpu_seconds
 from swarmd.config import load_config
 from swarmd.runtime.logging import configure_logging
 from swarmd.sim.faults import Fault, formation_t0
@@ -171,12 +172,12 @@ def run(args: argparse.Namespace) -> int:
         camera_workers=1,
     )
     sim = Simulation(cfg, opts)
-    wall0, cpu0 = time.perf_counter(), time.process_time()
+    wall0, cpu0 = time.perf_counter(), cpu_seconds()
     report = asyncio.run(sim.run())
     out = {
         "sim_minutes": round(report.sim_seconds / 60.0, 1),
         "wall_minutes": round((time.perf_counter() - wall0) / 60.0, 1),
-        "cpu_minutes": round((time.process_time() - cpu0) / 60.0, 1),
+        "cpu_minutes": round((cpu_seconds() - cpu0) / 60.0, 1),  # with the camera worker
         "completed": report.completed,
         "task_faults": report.faults,
         "faults_injected": len(faults.log),
