@@ -15,6 +15,7 @@ from swarmd.vision import (
     MarkerDetection,
     RenderedCamera,
     predicted_window,
+    predicted_windows,
 )
 from swarmd.vision.pipeline import _merge
 
@@ -58,6 +59,26 @@ def test_prediction_hint_restricts_the_search() -> None:
     assert _ours(elsewhere.process(img, [(700.0, 100.0, hint[2])])) == []
     behind = predicted_window(-TARGET.pos_ned * 3, CAMERA, MOUNT, 0.0, Attitude(), 0.12)
     assert behind is None
+
+
+def test_windows_of_many_drones_at_once_match_one_at_a_time() -> None:
+    rng = np.random.default_rng(4)
+    rows = rng.uniform(-4.0, 4.0, size=(40, 3))
+    rows[:, 2] *= 0.2
+    rows[3] = -TARGET.pos_ned * 3  # behind the camera
+    servo, att = 0.7, Attitude(0.1, -0.2, 0.4)
+    batch = predicted_windows(rows, CAMERA, MOUNT, servo, att, 0.12)
+    one_by_one = [predicted_window(r, CAMERA, MOUNT, servo, att, 0.12) for r in rows]
+    assert batch[3] is None
+    assert 5 < sum(w is not None for w in batch) < 35  # some drones in view, some outside
+    for b, o in zip(batch, one_by_one, strict=True):
+        assert (b is None) == (o is None)
+        if b is not None and o is not None:
+            np.testing.assert_allclose(b, o, rtol=1e-12, atol=1e-9)
+        if b is not None:  # the window is where the chain puts the drone
+            p_cam = MOUNT.frd_to_cam(rows[batch.index(b)] @ att.r_ned_frd(), servo)
+            px, _ = CAMERA.project(p_cam.reshape(1, 3))
+            assert math.dist(b[:2], px[0]) < 1e-6
 
 
 def test_overlapping_windows_are_merged() -> None:

@@ -139,20 +139,18 @@ class CameraModel:
         A point is valid when it lies within :attr:`max_angle_rad` of the optical axis
         (for the pinhole model: in front of the camera). Invalid rows hold NaN.
         """
-        p = np.asarray(points_cam, dtype=np.float64).reshape(-1, 3)
-        x, y, z = p[:, 0], p[:, 1], p[:, 2]
-        rho = np.hypot(x, y)
-        theta = np.arctan2(rho, z)
-        # arctan2 is finite or NaN, and NaN fails the comparison: no separate finiteness test
-        valid = theta < self.max_angle_rad
-        if self.model == "fisheye" and _all(valid, axis=None):  # the common case: no masking needed
-            return self._fisheye_px(theta, rho, p[:, :2]), valid
-        out = np.full((p.shape[0], 2), np.nan)
-        if not _any(valid, axis=None):
-            return out, valid
+        p = np.ascontiguousarray(points_cam, dtype=np.float64).reshape(-1, 3)
+        out = np.empty((p.shape[0], 2))
+        valid = np.empty(p.shape[0], np.bool_)
         if self.model == "fisheye":
-            out[valid] = self._fisheye_px(theta[valid], rho[valid], p[valid, :2])
-        else:
+            _fisheye_project_kernel(
+                p, self._f_xy, self._c_xy, self._dist, self.max_angle_rad, out, valid
+            )
+            return out, valid
+        # arctan2 is finite or NaN, and NaN fails the comparison: no separate finiteness test
+        valid[:] = np.arctan2(np.hypot(p[:, 0], p[:, 1]), p[:, 2]) < self.max_angle_rad
+        out[:] = np.nan
+        if _any(valid, axis=None):
             pts = np.ascontiguousarray(p[valid]).reshape(-1, 1, 3)
             img, _ = cv2.projectPoints(pts, np.zeros(3), np.zeros(3), self.K, self.dist_coeffs)
             out[valid] = img.reshape(-1, 2)
@@ -182,18 +180,9 @@ class CameraModel:
         _fisheye_rays_kernel(np.ascontiguousarray(p), self._f_xy, self._c_xy, self._dist, out)
         return out
 
-    def _theta_d(self, theta: Array) -> Array:
+    def _theta_d(self, theta: float) -> float:
         """Fisheye distorted angle ``theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)``."""
-        k1, k2, k3, k4 = self.distortion or (0.0, 0.0, 0.0, 0.0)
-        t2 = theta * theta
-        return theta * (1.0 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
-
-    def _fisheye_px(self, theta: Array, rho: Array, xy_cam: Array) -> Array:
-        """Pixels of camera-frame rays off the axis by ``theta``, ``rho = |(x, y)|``:
-        ``u = fx x theta_d / rho + cx``, ``v = fy y theta_d / rho + cy``, both columns at once."""
-        scale = np.divide(self._theta_d(theta), rho, out=np.ones_like(rho), where=rho > 1e-12)
-        px: Array = (self._f_xy * xy_cam) * scale[:, None] + self._c_xy
-        return px
+        return _theta_d_kernel(theta, self._dist)
 
     def beyond_angle(self, px: Array, angle_rad: float) -> NDArray[np.bool_]:
         """Which ``(N, 2)`` pixels see rays more than ``angle_rad`` off the optical axis."""
@@ -201,7 +190,7 @@ class CameraModel:
         mx = (p[:, 0] - self.cx) / self.fx
         my = (p[:, 1] - self.cy) / self.fy
         if self.model == "fisheye":  # theta_d(theta) increases monotonically over the lens's range
-            limit = float(self._theta_d(np.array(angle_rad)))
+            limit = self._theta_d(angle_rad)
             return np.asarray(np.hypot(mx, my) > limit)
         return np.asarray(self.ray_angles(p) > angle_rad)
 
@@ -209,6 +198,40 @@ class CameraModel:
         """Off-axis angle (rad) of the rays through ``(N, 2)`` pixels."""
         r = self.rays(px)
         return np.asarray(np.arccos(np.clip(r[:, 2], -1.0, 1.0)), dtype=np.float64)
+
+
+@jit
+def _theta_d_kernel(theta: float, k: Array) -> float:
+    """``theta (1 + k1 theta^2 + k2 theta^4 + k3 theta^6 + k4 theta^8)`` (Horner in ``theta^2``)."""
+    t2 = theta * theta
+    return float(theta * (1.0 + t2 * (k[0] + t2 * (k[1] + t2 * (k[2] + t2 * k[3])))))
+
+
+@jit
+def _fisheye_project_kernel(
+    p: Array,
+    f_xy: Array,
+    c_xy: Array,
+    k: Array,
+    max_angle: float,
+    out: Array,
+    valid: NDArray[np.bool_],
+) -> None:
+    """Fisheye projection of the ``(N, 3)`` camera-frame points ``p``: ``rho = |(x, y)|``,
+    ``theta = atan2(rho, z)``, valid when ``theta < max_angle`` (NaN fails it); then
+    ``(u, v) = f (x, y) theta_d / rho + c`` (``theta_d / rho`` taken as 1 on the axis), NaN for
+    invalid rows."""
+    for n in range(p.shape[0]):
+        x, y = p[n, 0], p[n, 1]
+        rho = math.hypot(x, y)
+        theta = math.atan2(rho, p[n, 2])
+        valid[n] = theta < max_angle
+        if not valid[n]:
+            out[n, 0] = out[n, 1] = np.nan
+            continue
+        scale = _theta_d_kernel(theta, k) / rho if rho > 1e-12 else 1.0
+        out[n, 0] = f_xy[0] * x * scale + c_xy[0]
+        out[n, 1] = f_xy[1] * y * scale + c_xy[1]
 
 
 @jit

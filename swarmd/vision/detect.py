@@ -307,10 +307,15 @@ def _fit_corners(
 
 
 def prepare() -> None:
-    """Compile the corner-refinement kernels now (or load them from the disk cache)."""
+    """Compile the detection path's kernels now (or load them from the disk cache): corner
+    refinement and the fisheye lens model's projections (pose check, rays, angle limit)."""
     gray = np.zeros((32, 32), np.uint8)
     gray[8:24, 8:24] = 255
-    refine_corners(gray, np.array([[8.0, 8.0], [24.0, 8.0], [24.0, 24.0], [8.0, 24.0]]))
+    square = np.array([[8.0, 8.0], [24.0, 8.0], [24.0, 24.0], [8.0, 24.0]])
+    refine_corners(gray, square)
+    lens = CameraModel(20.0, 20.0, 16.0, 16.0, 32, 32, (0.0,) * 4, "fisheye")
+    estimate_marker_pose(square, lens, 0.1)
+    lens.rays(square)
 
 
 def _detector_parameters() -> cv2.aruco.DetectorParameters:

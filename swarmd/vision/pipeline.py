@@ -122,6 +122,32 @@ def _dedupe(found: list[MarkerDetection]) -> list[MarkerDetection]:
     return out
 
 
+def predicted_windows(
+    rel_pos_ned: NDArray[np.float64],
+    camera: CameraModel,
+    mount: CameraMount,
+    servo_angle_rad: float,
+    attitude: Attitude,
+    body_radius_m: float,
+) -> list[tuple[float, float, float] | None]:
+    """Where drones at the ``(M, 3)`` rows of ``rel_pos_ned`` (level NED, from the own body
+    centre) appear: ``(u, v, size_px)`` per row, ``None`` for a row outside the image (or not
+    finite). ``p_cam = (p_ned - lens_ned) R_ned_cam`` with one rotation for all rows, and
+    ``size_px = 2 r fx / |p_cam|``. Feed to :meth:`DetectionPipeline.process`."""
+    r_ned_frd = attitude.r_ned_frd()
+    lens_ned = r_ned_frd @ mount.lens_frd(servo_angle_rad)
+    r_ned_cam = r_ned_frd @ mount.r_frd_cam(servo_angle_rad)
+    p_cam = (np.asarray(rel_pos_ned, dtype=np.float64).reshape(-1, 3) - lens_ned) @ r_ned_cam
+    px, valid = camera.project(p_cam)
+    seen = valid & camera.contains(px)
+    dist = np.sqrt(np.einsum("ij,ij->i", p_cam, p_cam))
+    size = 2.0 * body_radius_m * camera.fx / np.maximum(dist, 0.05)
+    return [
+        (float(px[k, 0]), float(px[k, 1]), float(size[k])) if seen[k] else None
+        for k in range(p_cam.shape[0])
+    ]
+
+
 def predicted_window(
     rel_pos_ned: NDArray[np.float64],
     camera: CameraModel,
@@ -130,14 +156,7 @@ def predicted_window(
     attitude: Attitude,
     body_radius_m: float,
 ) -> tuple[float, float, float] | None:
-    """Where a drone at ``rel_pos_ned`` (from the own body centre) appears: ``(u, v, size_px)``,
-    or ``None`` when it is outside the image. Feed to :meth:`DetectionPipeline.process`."""
-    p_cam = (
-        np.asarray(rel_pos_ned, dtype=np.float64) - mount.lens_ned(servo_angle_rad, attitude)
-    ) @ mount.r_ned_cam(servo_angle_rad, attitude)
-    px, valid = camera.project(p_cam.reshape(1, 3))
-    if not valid[0] or not camera.contains(px)[0]:
-        return None
-    dist = float(np.linalg.norm(p_cam))
-    size = 2.0 * body_radius_m * camera.fx / max(dist, 0.05)
-    return float(px[0, 0]), float(px[0, 1]), size
+    """:func:`predicted_windows` of one drone at ``rel_pos_ned`` (3,)."""
+    return predicted_windows(rel_pos_ned, camera, mount, servo_angle_rad, attitude, body_radius_m)[
+        0
+    ]

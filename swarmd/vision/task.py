@@ -41,7 +41,7 @@ from swarmd.vision.chain import Attitude
 from swarmd.vision.detect import MarkerDetection
 from swarmd.vision.history import AttitudeHistory, HistoryError, ServoHistory
 from swarmd.vision.measure import DetectionBuilder
-from swarmd.vision.pipeline import DetectionPipeline, predicted_window
+from swarmd.vision.pipeline import DetectionPipeline, predicted_windows
 
 if TYPE_CHECKING:
     from swarmd.config.schema import SwarmConfig
@@ -302,15 +302,19 @@ class CameraTask:
             attitude = self.attitude_history.attitude_at(t)
         except HistoryError:
             return 0
-        hints = []
-        for j, row in enumerate(np.asarray(rel_pos_ned, dtype=np.float64).reshape(-1, 3)):
-            if j == self.builder.self_index or not np.all(np.isfinite(row)):
-                continue
-            w = predicted_window(
-                row, self.camera, self.builder.mount, servo, attitude, self.builder.body_radius_m
-            )
-            if w is not None:
-                hints.append(w)
+        rows = np.asarray(rel_pos_ned, dtype=np.float64).reshape(-1, 3)
+        wanted = np.isfinite(rows).sum(axis=1) == 3
+        if 0 <= self.builder.self_index < len(rows):
+            wanted[self.builder.self_index] = False
+        windows = predicted_windows(
+            rows[wanted],
+            self.camera,
+            self.builder.mount,
+            servo,
+            attitude,
+            self.builder.body_radius_m,
+        )
+        hints = [w for w in windows if w is not None]
         self.set_roi_hints(hints)
         return len(hints)
 
