@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import math
 import tracemalloc
 
@@ -107,12 +108,16 @@ def test_angle_statistics_are_streamed_exactly_in_constant_memory() -> None:
     assert stats.std_deg == pytest.approx(err.std(), rel=1e-9)
     # a long flight must not grow the accumulator (the old one kept every sample: ~150 B each)
     pos, ref = circle(4) + 0.01, circle(4)
+    # a full collection empties CPython's free lists, whose objects stay traced; without it the
+    # tuple free list (up to 2000 x 56 B) fills or drains with what earlier tests left behind
     tracemalloc.start()
     for _ in range(2000):  # numpy's own first-use caches settle here
         m.add(pos, ref, in_hold=True)
+    gc.collect()
     before = tracemalloc.get_traced_memory()[0]
     for _ in range(10_000):
         m.add(pos, ref, in_hold=True)
+    gc.collect()
     grown = tracemalloc.get_traced_memory()[0] - before
     tracemalloc.stop()
     assert grown < 20_000, f"{grown} bytes for 10000 samples"

@@ -132,6 +132,25 @@ def _sigma_int(x: float) -> float:
     return x**4 * (2.5 + x * (-3.0 + x))
 
 
+# The same three polynomials on one float (the per-tick queries; numpy scalars cost more).
+def _sigma_f(x: float) -> float:
+    """:func:`smoothstep5` of a float."""
+    x = min(max(x, 0.0), 1.0)
+    return x**3 * (10.0 + x * (-15.0 + 6.0 * x))
+
+
+def _sigma_d1_f(x: float) -> float:
+    """:func:`_sigma_d1` of a float: ``30 x^2 (1 - x)^2``."""
+    x = min(max(x, 0.0), 1.0)
+    return 30.0 * x**2 * (1.0 - x) ** 2
+
+
+def _sigma_d2_f(x: float) -> float:
+    """:func:`_sigma_d2` of a float: ``60 x (1 - x) (1 - 2x)``."""
+    x = min(max(x, 0.0), 1.0)
+    return 60.0 * x * (1.0 - x) * (1.0 - 2.0 * x)
+
+
 def slot_offsets_ned(formation: FormationConfig, n: int) -> FloatArray:
     """Slot offsets about ``center_ned`` at phase zero, ``(n, 3)``; z is relative to the altitude.
 
@@ -241,13 +260,13 @@ class _SpeedProfile:
             return 0.0, 0.0, 0.0
         if t < tr:
             x = t / tr
-            return v * tr * _sigma_int(x), v * float(smoothstep5(x)), v * float(_sigma_d1(x)) / tr
+            return v * tr * _sigma_int(x), v * _sigma_f(x), v * _sigma_d1_f(x) / tr
         if t < tr + tc:
             return v * tr / 2.0 + v * (t - tr), v, 0.0
         if t < 2.0 * tr + tc:
             x = (t - tr - tc) / tr
             dist = v * tr / 2.0 + v * tc + v * tr * (x - _sigma_int(x))
-            return dist, v * (1.0 - float(smoothstep5(x))), -v * float(_sigma_d1(x)) / tr
+            return dist, v * (1.0 - _sigma_f(x)), -v * _sigma_d1_f(x) / tr
         return self.length, 0.0, 0.0
 
 
@@ -294,7 +313,11 @@ class FormationReference:
         self.goals_ned.setflags(write=False)
 
         legs = self.goals_ned - p0
+        self._legs = legs  # g_i - p0_i
         self.assemble_length_m = np.linalg.norm(legs, axis=1)
+        # the translation's unit direction (cos h, sin h, 0), one row per drone (for at())
+        h = math.radians(f.heading_deg)
+        self._heading_rows = np.tile(np.array([math.cos(h), math.sin(h), 0.0]), (n, 1))
         t_as = _quintic_duration(
             float(self.assemble_length_m.max()),
             f.assemble_speed_mps,
@@ -408,10 +431,10 @@ class FormationReference:
                 zeros = np.zeros((n, 3))
                 return ReferenceSample(t, phase, self.starts_ned.copy(), zeros, zeros.copy())
             x = t / self._t_assemble
-            legs = self.goals_ned - self.starts_ned
-            pos = self.starts_ned + float(smoothstep5(x)) * legs
-            vel = float(_sigma_d1(x)) / self._t_assemble * legs
-            acc = float(_sigma_d2(x)) / self._t_assemble**2 * legs
+            legs = self._legs
+            pos = self.starts_ned + _sigma_f(x) * legs
+            vel = _sigma_d1_f(x) / self._t_assemble * legs
+            acc = _sigma_d2_f(x) / self._t_assemble**2 * legs
             return ReferenceSample(t, phase, pos, vel, acc)
         dist, speed, tang = self._profile.at(t - self._t_motion)
         f = self.formation
@@ -430,11 +453,10 @@ class FormationReference:
             vel = speed * e_th
             acc = tang * e_th - (speed**2 / r) * e_r
             return ReferenceSample(t, phase, pos, vel, acc)
-        h = math.radians(f.heading_deg)
-        u = np.array([math.cos(h), math.sin(h), 0.0])
+        u = self._heading_rows  # (cos h, sin h, 0) per drone, h = heading_deg
         pos = self.goals_ned + dist * u
-        vel = np.tile(speed * u, (n, 1))
-        acc = np.tile(tang * u, (n, 1))
+        vel = speed * u
+        acc = tang * u
         return ReferenceSample(t, phase, pos, vel, acc)
 
     def sample(

@@ -1,4 +1,4 @@
-"""The consensus formation control law and its safety shaping (pure numpy, common NED frame).
+"""The consensus formation control law and its safety shaping (common NED frame).
 
 Law (paper, "Formation Control"), per drone ``i`` on the double-integrator outer loop
 ``x_i' = v_i``, ``v_i' = u_i``::
@@ -220,6 +220,12 @@ class FormationController:
         self._fence_hi = np.asarray(safety.geofence.max_ned, dtype=np.float64)
         self._brake = control.brake_fraction * safety.max_accel_mps2
         self._k_lim = 1.0 / control.vehicle_tau_s
+        # The same constants as Python floats for :meth:`command` (one drone, float arithmetic).
+        self._fence_lo_f = tuple(float(x) for x in safety.geofence.min_ned)
+        self._fence_hi_f = tuple(float(x) for x in safety.geofence.max_ned)
+        self._tau_sq = control.vehicle_tau_s**2
+        self._brake_tau = self._brake * control.vehicle_tau_s
+        self._accel_sq = safety.max_accel_mps2**2
 
     def command(
         self,
@@ -242,21 +248,14 @@ class FormationController:
         the formation term); ``ref_rel``/``ref_own``: the reference at the time of the estimate /
         of the own VIO sample, to carry those measurements to now along the plan (default: no
         propagation).
+
+        Computed on Python floats (:meth:`_command_one`, the daemon's per-tick path);
+        :meth:`command_batch` is the array form of the same steps, and
+        ``tests/test_hot_path_equivalence.py`` holds the two together.
         """
-        rel = np.asarray(rel_pos_ned, dtype=np.float64)
-        stale_m = None if stale is None else np.asarray(stale, dtype=bool)[None, :]
-        batch = self.command_batch(
-            [i],
-            np.asarray(pos_ned, dtype=np.float64).reshape(1, 3),
-            np.asarray(vel_ned, dtype=np.float64).reshape(1, 3),
-            ref,
-            rel.reshape(1, *rel.shape),
-            weights,
-            stale=stale_m,
-            ref_rel=ref_rel,
-            ref_own=ref_own,
+        return self._command_one(
+            i, pos_ned, vel_ned, ref, rel_pos_ned, weights, stale, ref_rel, ref_own
         )
-        return batch.row(0)
 
     def command_batch(
         self,
@@ -353,6 +352,241 @@ class FormationController:
             geofence_active=fence,
             neighbours_used=np.count_nonzero(w > 0.0, axis=1).astype(np.intp),
         )
+
+    def _command_one(
+        self,
+        i: int,
+        pos_ned: ArrayLike,
+        vel_ned: ArrayLike,
+        ref: ReferenceSample,
+        rel_pos_ned: ArrayLike,
+        weights: ArrayLike,
+        stale: Sequence[bool] | None,
+        ref_rel: ReferenceSample | None,
+        ref_own: ReferenceSample | None,
+    ) -> ControlOutput:
+        """:meth:`command_batch` for the one drone ``i``, step by step on Python floats.
+
+        The same formulas, clamps and order of limiting as the array form (the module docstring;
+        :meth:`command_batch`, :meth:`_separate`, :meth:`_geofence`), written per component: on
+        3-vectors of a few drones numpy's per-call overhead is most of the cost. Per neighbour
+        ``j`` the loop carries ``x^_ij`` to now, adds it to the formation term, and keeps what
+        separation needs; separation, speed, acceleration and geofence then act on ``v_sp``.
+        """
+        c, s = self.control, self.safety
+        n = ref.pos_ned.shape[0]
+        pos_a = np.asarray(pos_ned, dtype=np.float64)
+        vel_a = np.asarray(vel_ned, dtype=np.float64)
+        rel_a = np.asarray(rel_pos_ned, dtype=np.float64)
+        w_all = np.asarray(weights, dtype=np.float64)
+        if pos_a.size != 3 or vel_a.size != 3 or rel_a.shape != (n, 3):
+            raise ControlError(
+                f"shapes: pos {(1, *pos_a.shape)}, vel {(1, *vel_a.shape)}, "
+                f"rel {(1, *rel_a.shape)} for 1 of {n} drones"
+            )
+        if w_all.shape != (n, n) or not np.isfinite(w_all).all():
+            raise ControlError(f"weights must be a finite ({n}, {n}) matrix, got {w_all.shape}")
+        if not 0 <= i < n:
+            raise ControlError(f"drone indices {[i]} outside 0..{n - 1}")
+        px, py, pz = pos_a.reshape(3).tolist()
+        vx, vy, vz = vel_a.reshape(3).tolist()
+        if not all(map(math.isfinite, (px, py, pz, vx, vy, vz))):
+            raise ControlError("own position or velocity is not finite")
+        if stale is not None and len(stale) != n:
+            raise ControlError(f"stale has {len(stale)} entries for {n} drones")
+        ref_pos: list[list[float]] = ref.pos_ned.tolist()
+        ref_vel: list[list[float]] = ref.vel_ned.tolist()
+        rpx, rpy, rpz = ref_pos[i]
+        rvx, rvy, rvz = ref_vel[i]
+        rax, ray, raz = ref.acc_ned[i].tolist()
+        # X_i + r*_i(now) - r*_i(then), v_i + v*_i(now) - v*_i(then)
+        if ref_own is not None:
+            opx, opy, opz = ref_own.pos_ned[i].tolist()
+            ovx, ovy, ovz = ref_own.vel_ned[i].tolist()
+            px, py, pz = px + (rpx - opx), py + (rpy - opy), pz + (rpz - opz)
+            vx, vy, vz = vx + (rvx - ovx), vy + (rvy - ovy), vz + (rvz - ovz)
+        then_pos: list[list[float]] | None = None
+        if ref_rel is not None:
+            then_pos = ref_rel.pos_ned.tolist()
+            tix, tiy, tiz = then_pos[i]
+        rel: list[list[float]] = rel_a.tolist()
+        w_row: list[float] = w_all[i].tolist()
+
+        # -- the paper's law; per neighbour also what separation needs --
+        cx = cy = cz = 0.0
+        used = 0
+        # (j, x^_ij carried to now, desired offset d*_ij = r*_j - r*_i) of every other drone
+        # with a finite estimate
+        known: list[tuple[int, float, float, float, float, float, float]] = []
+        for j in range(n):
+            qx, qy, qz = ref_pos[j]
+            dx, dy, dz = qx - rpx, qy - rpy, qz - rpz
+            x, y, z = rel[j]
+            if then_pos is not None:  # x^_ij + d*_ij(now) - d*_ij(then)
+                hx, hy, hz = then_pos[j]
+                x += dx - (hx - tix)
+                y += dy - (hy - tiy)
+                z += dz - (hz - tiz)
+            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+                continue  # unknown: skipped
+            if stale is None or not stale[j]:
+                w = w_row[j]
+                cx += w * (x - dx)
+                cy += w * (y - dy)
+                cz += w * (z - dz)
+                used += w > 0.0
+            if j != i:
+                known.append((j, x, y, z, dx, dy, dz))
+        ux = rax + c.kp * (rpx - px) + c.kv * (rvx - vx) + c.kf * cx
+        uy = ray + c.kp * (rpy - py) + c.kv * (rvy - vy) + c.kf * cy
+        uz = raz + c.kp * (rpz - pz) + c.kv * (rvz - vz) + c.kf * cz
+
+        ax, ay, az = rax, ray, raz
+        a_lim = s.max_accel_mps2
+        norm = math.sqrt(ax * ax + ay * ay + az * az)
+        if norm > a_lim:
+            k = a_lim / max(norm, 1e-300)
+            ax, ay, az = ax * k, ay * k, az * k
+        kv = c.kv
+        sx, sy, sz = vx + (ux - ax) / kv, vy + (uy - ay) / kv, vz + (uz - az) / kv
+
+        # -- 1. separation keeping (see _separate) --
+        d_min = s.min_separation_m
+        a_b = self._brake
+        tau, tau_sq = c.vehicle_tau_s, self._tau_sq
+        # the approach speed along each direction is judged on the setpoint before any shaping
+        s0x, s0y, s0z = sx - rvx, sy - rvy, sz - rvz
+        mx, my, mz = vx - rvx, vy - rvy, vz - rvz
+        sep = False
+        for j, x, y, z, dx, dy, dz in known:
+            d = math.sqrt(x * x + y * y + z * z)
+            if not math.isfinite(d):
+                continue
+            k = d if d > 1e-12 else 1e-12  # max(d, 1e-12)
+            tx, ty, tz = x / k, y / k, z / k
+            half_gap = 0.5 * max(d - d_min, 0.0)
+            cap = a_b * (math.sqrt(tau_sq + 2.0 * half_gap / a_b) - tau)
+            chord = math.sqrt(dx * dx + dy * dy + dz * dz)
+            k = chord if chord > 1e-9 else 1e-9  # max(chord, 1e-9)
+            nx, ny, nz = dx / k, dy / k, dz / k
+            qx, qy, qz = ref_vel[j]
+            ex, ey, ez = rvx - qx, rvy - qy, rvz - qz  # v*_i - v*_j
+            agree = min(max((nx * tx + ny * ty + nz * tz - 0.8) / 0.15, 0.0), 1.0)
+            planned = agree * (ex * nx + ey * ny + ez * nz) + (1.0 - agree) * (
+                ex * tx + ey * ty + ez * tz
+            )
+            closing = s0x * tx + s0y * ty + s0z * tz + planned
+            approach = mx * tx + my * ty + mz * tz + planned
+            if not (closing > cap or approach > cap or d < d_min):
+                continue
+            sep = True
+            if d < 1e-6:  # coincident estimate: push apart along the desired offset
+                if chord > 1e-9:
+                    tx, ty, tz = dx / chord, dy / chord, dz / chord
+                else:
+                    tx, ty, tz = (1.0 if j > i else -1.0), 0.0, 0.0
+            excess = (sx - rvx) * tx + (sy - rvy) * ty + (sz - rvz) * tz + planned - cap
+            if excess > 0.0:
+                sx, sy, sz = sx - excess * tx, sy - excess * ty, sz - excess * tz
+            if approach > cap:  # already too fast: brake at a_b through the loop
+                excess = (sx - vx) * tx + (sy - vy) * ty + (sz - vz) * tz + self._brake_tau
+                if excess > 0.0:
+                    sx, sy, sz = sx - excess * tx, sy - excess * ty, sz - excess * tz
+            if d < d_min:
+                k = c.separation_gain * (d_min - d)
+                sx, sy, sz = sx - k * tx, sy - k * ty, sz - k * tz
+
+        # -- 2. speed limit --
+        v_lim = s.max_speed_mps
+        norm = math.sqrt(sx * sx + sy * sy + sz * sz)
+        spd_lim = norm > v_lim
+        if spd_lim:
+            k = v_lim / max(norm, 1e-300)
+            sx, sy, sz = sx * k, sy * k, sz * k
+
+        # -- 3. acceleration limit (see _feedback_scale): |a_ff + scale k (v_sp - v)| <= a_max --
+        k_lim = self._k_lim
+        gx, gy, gz = k_lim * (sx - vx), k_lim * (sy - vy), k_lim * (sz - vz)
+        scale = 1.0
+        hx, hy, hz = ax + gx, ay + gy, az + gz
+        if hx * hx + hy * hy + hz * hz > self._accel_sq:
+            aa = ax * ax + ay * ay + az * az
+            ad = ax * gx + ay * gy + az * gz
+            dd = gx * gx + gy * gy + gz * gz
+            disc = math.sqrt(max(ad * ad - dd * (aa - self._accel_sq), 0.0))
+            scale = min(max((-ad + disc) / max(dd, 1e-300), 0.0), 1.0)
+        sx, sy, sz = vx + scale * (sx - vx), vy + scale * (sy - vy), vz + scale * (sz - vz)
+
+        # -- 4. geofence (see _geofence) --
+        v_sp = [sx, sy, sz]
+        a_ff = [ax, ay, az]
+        fence = self._geofence_one((px, py, pz), (vx, vy, vz), v_sp, a_ff)
+        sx, sy, sz = v_sp
+        ax, ay, az = a_ff
+        if fence:
+            norm = math.sqrt(sx * sx + sy * sy + sz * sz)
+            if norm > v_lim:
+                k = v_lim / max(norm, 1e-300)
+                sx, sy, sz = sx * k, sy * k, sz * k
+        norm = math.sqrt(ax * ax + ay * ay + az * az)
+        if norm > a_lim:
+            k = a_lim / max(norm, 1e-300)
+            ax, ay, az = ax * k, ay * k, az * k
+
+        return ControlOutput(
+            vel_ned=np.array((sx, sy, sz)),
+            acc_ned=np.array((ax, ay, az)),
+            yaw_rad=self.yaw_rad,
+            u_ned=np.array((ux, uy, uz)),
+            u_cmd_ned=np.array(
+                (ax + k_lim * (sx - vx), ay + k_lim * (sy - vy), az + k_lim * (sz - vz))
+            ),
+            accel_limited=scale < 1.0,
+            speed_limited=spd_lim,
+            separation_active=sep,
+            geofence_active=fence,
+            neighbours_used=used,
+        )
+
+    def _geofence_one(
+        self,
+        pos: tuple[float, float, float],
+        vel: tuple[float, float, float],
+        v_sp: list[float],
+        a_ff: list[float],
+    ) -> bool:
+        """:meth:`_geofence` for one drone on floats: shapes ``v_sp``/``a_ff`` in place."""
+        margin = self.safety.geofence_margin_m
+        a_b = self._brake
+        lo, hi = self._fence_lo_f, self._fence_hi_f
+        sx, sy, sz = v_sp
+        vx, vy, vz = vel
+        speed = max(math.sqrt(sx * sx + sy * sy + sz * sz), math.sqrt(vx * vx + vy * vy + vz * vz))
+        wall = min(min(h - p, p - q) for p, q, h in zip(pos, lo, hi, strict=True))
+        if wall - margin > speed * speed / (2.0 * a_b) + 1e-9:
+            return False
+        k_ret = self.control.geofence_return_gain
+        v_max = self.safety.max_speed_mps
+        touched = False
+        for sign in (1.0, -1.0):
+            for k in range(3):
+                # outward = +sign; dist = distance to that wall (negative: outside the box)
+                dist = hi[k] - pos[k] if sign > 0.0 else pos[k] - lo[k]
+                v_out = sign * v_sp[k]
+                a_out = sign * a_ff[k]
+                v_meas = sign * vel[k]
+                room = 2.0 * a_b * max(dist - margin, 0.0)  # cap^2 of the braking curve
+                cap = max(k_ret * dist, -v_max) if dist < 0.0 else math.sqrt(room)
+                braking = dist >= 0.0 and v_meas > 0.0 and v_meas * v_meas >= room
+                no_push = dist - margin <= 0.0 or braking
+                touched |= v_out > cap or braking or (no_push and a_out > 0.0)
+                if no_push:
+                    a_out = min(a_out, 0.0)
+                if braking:
+                    a_out = min(a_out, -a_b)
+                v_sp[k] = sign * min(v_out, cap)
+                a_ff[k] = sign * a_out
+        return touched
 
     def _separate(
         self,
