@@ -22,6 +22,7 @@ A neighbour reporting a VIO reset is re-anchored.
 from __future__ import annotations
 
 import asyncio
+import math
 from collections import deque
 from collections.abc import Callable, Sequence
 
@@ -62,6 +63,7 @@ class EstimatorTask:
         self.state = state
         self.events = events
         self.i = state.self_index
+        self._neighbours = tuple(state.neighbours)
         self.estimator = RelativeEstimator(self.i, cfg.n_drones, cfg.estimator)
         self._starts = nominal_starts_ned(cfg)
         self._seen_detection_seq = 0
@@ -225,30 +227,53 @@ class EstimatorTask:
         if cfg.frame_consensus_tau_s <= 0.0 or self._frame_base is None or dt <= 0.0:
             return
         now = inp.t
-        for j in self.state.neighbours:
-            if blocks[j] & _VISION_BLOCKS:  # this frame's blocks of row j
+        for j in self._neighbours:
+            if not blocks[j].isdisjoint(_VISION_BLOCKS):  # this frame's blocks of row j
                 self._vision_t[j] = now
         if self._is_frame_anchor(now):
             return
-        x = self.estimator.estimate()
-        own = np.asarray(inp.own_vio[0], dtype=np.float64) + self._frame_base + self._frame_corr
-        errors = []
+        # 3-vectors as Python floats: the same IEEE operations in the same order as the array
+        # expressions they replace (numpy call overhead dominates at this size)
+        x = self.estimator.estimate().tolist()
+        own = [
+            a + b + c
+            for a, b, c in zip(
+                np.asarray(inp.own_vio[0], dtype=np.float64).tolist(),
+                self._frame_base.tolist(),
+                self._frame_corr.tolist(),
+                strict=True,
+            )
+        ]
+        total: list[float] | None = None  # sum_j e_ij, accumulated in order (as np.sum does)
+        count = 0
         for j, (vio_j, _) in inp.peer_vio.items():
             snap = self.state.peers[j].latest
             offset_j = None if snap is None else snap.value.frame_offset_ned
+            x_j = x[j]
             if (
                 offset_j is None
                 or now - self._vision_t[j] > CONSENSUS_VISION_S
                 or now - self._peer_reset_t[j] <= CONSENSUS_VISION_S
-                or not np.isfinite(x[j]).all()
+                or not (math.isfinite(x_j[0]) and math.isfinite(x_j[1]) and math.isfinite(x_j[2]))
             ):
                 continue
-            errors.append(np.asarray(vio_j, dtype=np.float64) + offset_j - own - x[j])
-        if not errors:
+            e_ij = [  # (F_j - F_i) - x_ij
+                v + c - f - r
+                for v, c, f, r in zip(
+                    np.asarray(vio_j, dtype=np.float64).tolist(),
+                    np.asarray(offset_j, dtype=np.float64).tolist(),
+                    own,
+                    x_j,
+                    strict=True,
+                )
+            ]
+            total = e_ij if total is None else [a + b for a, b in zip(total, e_ij, strict=True)]
+            count += 1
+        if total is None:
             return
-        step = np.sum(errors, axis=0) * (dt / ((len(errors) + 1) * cfg.frame_consensus_tau_s))
+        step = np.array(total) * (dt / ((count + 1) * cfg.frame_consensus_tau_s))
         limit = cfg.frame_consensus_max_mps * dt
-        norm = float(np.linalg.norm(step))
+        norm = math.sqrt(step.dot(step))  # == np.linalg.norm(step)
         if norm > limit:
             step *= limit / norm
         self._frame_corr = self._frame_corr + step
@@ -309,10 +334,14 @@ class EstimatorTask:
         checked = bad = 0
         for j, topic in self.state.ranges.items():
             r = topic.fresh(now, 0.3)
-            if r is None or r.filtered_m is None or not np.isfinite(x[j]).all():
+            if r is None or r.filtered_m is None:
+                continue
+            x_j = x[j]
+            a, b, c = x_j.tolist()  # == np.isfinite(x_j).all()
+            if not (math.isfinite(a) and math.isfinite(b) and math.isfinite(c)):
                 continue
             checked += 1
-            if abs(float(np.linalg.norm(x[j])) - r.filtered_m) > gate:
+            if abs(math.sqrt(x_j.dot(x_j)) - r.filtered_m) > gate:  # |x_j| as np.linalg.norm
                 bad += 1
         if checked and bad == checked:
             if self._inconsistent_since is None:

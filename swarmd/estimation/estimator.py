@@ -69,6 +69,38 @@ _SLOT_SIGN = np.array([s for _, s, _ in _SLOTS])
 _SLOT_ROBUST = np.array([r for _, _, r in _SLOTS])
 _VISION_SIGN = np.array([-1.0, 1.0])
 _VISION_ROBUST = np.array([True, True])
+# A row's blocks as a bit mask in update(): bit k set = block _BLOCK_NAMES[k] used.
+_BLOCK_NAMES = (DETECTION, PEER_DETECTION, RANGE, VIO, PRIOR)
+_DETECTION_BIT, _PEER_DETECTION_BIT, _RANGE_BIT, _VIO_BIT, _PRIOR_BIT = 1, 2, 4, 8, 16
+_VISION_MASK = _DETECTION_BIT | _PEER_DETECTION_BIT
+_MEASUREMENT_MASK = _DETECTION_BIT | _PEER_DETECTION_BIT | _RANGE_BIT | _VIO_BIT
+_BLOCK_SETS = tuple(
+    frozenset(name for k, name in enumerate(_BLOCK_NAMES) if mask >> k & 1)
+    for mask in range(1 << len(_BLOCK_NAMES))
+)
+Vec = list[float]  # a 3-vector as Python floats (NED, metres or m/s)
+_ZERO3: Vec = [0.0, 0.0, 0.0]
+_NAN3: Vec = [math.nan, math.nan, math.nan]  # never modified in place (rows are replaced)
+
+
+def _norm(v: NDArray[np.float64]) -> float:
+    """``np.linalg.norm(v)`` of a 3-vector, which is ``sqrt(v.dot(v))``, without its wrapper."""
+    return math.sqrt(v.dot(v))
+
+
+def _moved_detection(
+    detection: tuple[NDArray[np.float64], float, float], rel_vel: Vec | None, sign: float
+) -> tuple[Vec, float]:
+    """``(p + sign dv age, 1 / sigma^2)`` of a detection ``(p, sigma, age)`` (``dv = rel_vel``)."""
+    p, sigma, age = detection
+    target: Vec = p.tolist()
+    if rel_vel is not None and age != 0.0:
+        target = [
+            target[0] + sign * rel_vel[0] * age,
+            target[1] + sign * rel_vel[1] * age,
+            target[2] + sign * rel_vel[2] * age,
+        ]
+    return target, 1.0 / (sigma * sigma)
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,21 +161,28 @@ class RelativeEstimator:
         n = n_drones
         self._checker = InputChecker(self_index, n, cfg)
         self._neighbours = [j for j in range(n) if j != self_index]
+        self._neighbour_index = np.array(self._neighbours, dtype=np.intp)  # rows: all neighbours
         self._filters = {
             j: RangeFilter(cfg.range_filter, max_range_m=cfg.max_range_m) for j in self._neighbours
         }
+        self._use_vision = cfg.use_vision
+        self._use_uwb = cfg.use_uwb
+        self._range_inv_var = 1.0 / cfg.uwb_sigma_m**2
+        self._peer_velocity_hold_s = cfg.peer_velocity_hold_s
         self._x = np.full((n, 3), np.nan)
         self._x[self_index] = 0.0
         self._cov = np.full((n, 3, 3), np.nan)
         self._blocks: list[frozenset[str]] = [frozenset()] * n
-        self._last_meas_t = np.full(n, -np.inf)
-        self._vio_offset = np.full((n, 3), np.nan)
-        self._anchor_pending = np.zeros(n, dtype=bool)
-        self._peer_vel = np.full((n, 3), np.nan)
-        self._peer_vel_t = np.full(n, -np.inf)
-        self._prev_rel_vel = np.full((n, 3), np.nan)
-        self._path_m = np.zeros(n)  # distance flown per drone since initialize (own row = i)
-        self._path_at_anchor_m = np.zeros((n, 2))  # (own, peer) path when j was anchored
+        # Per-drone state, indexed by drone; 3-vectors as lists of floats, NaN when unknown.
+        self._last_meas_t = [-math.inf] * n
+        self._vio_offset = [_NAN3] * n
+        self._anchor_pending = [False] * n
+        self._peer_vel = [_NAN3] * n
+        self._peer_speed = [math.nan] * n  # |peer_vel|
+        self._peer_vel_t = [-math.inf] * n
+        self._prev_rel_vel = [_NAN3] * n
+        self._path_m = [0.0] * n  # distance flown per drone since initialize (own row = i)
+        self._path_at_anchor_m = [(0.0, 0.0)] * n  # (own, peer) path when j was anchored
         self._t_prev: float | None = None
         self._initialized = False
 
@@ -188,11 +227,11 @@ class RelativeEstimator:
         self._x[self.self_index] = 0.0
         self._cov = np.full((n, 3, 3), np.nan)
         self._blocks = [frozenset()] * n
-        self._last_meas_t[:] = -np.inf
-        self._vio_offset[:] = np.nan
-        self._anchor_pending[:] = False
-        self._path_m[:] = 0.0
-        self._path_at_anchor_m[:] = 0.0
+        self._last_meas_t = [-math.inf] * n
+        self._vio_offset = [_NAN3] * n
+        self._anchor_pending = [False] * n
+        self._path_m = [0.0] * n
+        self._path_at_anchor_m = [(0.0, 0.0)] * n
 
         rows: list[int] = []
         blocks: list[_InitBlocks] = []
@@ -229,17 +268,22 @@ class RelativeEstimator:
                 if j in f.ranges:
                     flt.push(f.t, f.ranges[j])
         last = frames[-1]
-        self._prev_rel_vel[:] = np.nan
-        self._peer_vel[:] = np.nan
-        self._peer_vel_t[:] = -np.inf
+        self._prev_rel_vel = [_NAN3] * n
+        self._peer_vel = [_NAN3] * n
+        self._peer_speed = [math.nan] * n
+        self._peer_vel_t = [-math.inf] * n
         for f in frames:
             for j, v in f.peer_vel.items():
-                self._peer_vel[j] = v
+                self._peer_vel[j] = v.tolist()
+                self._peer_speed[j] = _norm(v)
                 self._peer_vel_t[j] = f.t
         if last.own_vel is not None:
+            own_vel = last.own_vel.tolist()
             for j in self._neighbours:
                 if last.t - self._peer_vel_t[j] <= cfg.peer_velocity_hold_s:
-                    self._prev_rel_vel[j] = self._peer_vel[j] - last.own_vel
+                    self._prev_rel_vel[j] = [
+                        a - b for a, b in zip(self._peer_vel[j], own_vel, strict=True)
+                    ]
         self._t_prev = last.t
         self._initialized = True
         _log.info(
@@ -271,71 +315,84 @@ class RelativeEstimator:
             return self.estimate()
         cfg = self.config
         dt = frame.t - self._t_prev
-        own_vel = frame.own_vel
-        if own_vel is not None:
-            self._path_m[self.self_index] += math.sqrt(float(own_vel @ own_vel)) * dt
+        # The 3-vectors of one row are Python floats here: a few float operations each, where
+        # numpy would spend ~1 us per call on arrays this small (same IEEE operations, same order).
+        own_vel: Vec | None = None
+        if frame.own_vel is not None:
+            self._path_m[self.self_index] += _norm(frame.own_vel) * dt
+            own_vel = frame.own_vel.tolist()
+        own_pos = None if frame.own_pos is None else frame.own_pos.tolist()
+        x_prev: list[Vec] = self._x.tolist()
 
+        # the stack of the solved rows, flat; slots: detection, peer_detection, vio, prior
         rows: list[int] = []
-        m_max = len(self._neighbours)
-        offset = np.zeros((m_max, len(_SLOTS), 3))  # slots: detection, peer_detection, vio, prior
-        inv_var = np.zeros((m_max, len(_SLOTS)))
-        range_m = np.zeros((m_max, 1))
-        range_iv = np.zeros((m_max, 1))
-        used: dict[int, set[str]] = {}
+        x0: list[float] = []
+        offset: list[float] = []
+        inv_var: list[float] = []
+        range_m: list[float] = []
+        range_iv: list[float] = []
+        used: dict[int, int] = {}  # block masks (see _BLOCK_SETS)
         for j in self._neighbours:
-            m = len(rows)  # next free row of the stack
             peer_vel = self._peer_velocity(frame, j, dt)
-            rel_vel = peer_vel - own_vel if peer_vel is not None and own_vel is not None else None
-            prev_rel_vel = self._prev_rel_vel[j].copy()
-            self._prev_rel_vel[j] = rel_vel if rel_vel is not None else np.nan
-            names = self._measurement_blocks(
-                frame, j, rel_vel, offset[m], inv_var[m], range_m[m], range_iv[m]
+            rel_vel = (
+                [peer_vel[0] - own_vel[0], peer_vel[1] - own_vel[1], peer_vel[2] - own_vel[2]]
+                if peer_vel is not None and own_vel is not None
+                else None
             )
+            prev_rel_vel = self._prev_rel_vel[j]
+            self._prev_rel_vel[j] = rel_vel if rel_vel is not None else _NAN3
+            names, det, peer_det, rng = self._measurement_blocks(frame, j, rel_vel)
 
-            if not np.isfinite(self._x[j, 0]):  # never initialised: only vision can start it
-                if names & {DETECTION, PEER_DETECTION}:
-                    self._late_init(j, offset[m, :2], inv_var[m, :2], range_m[m], range_iv[m])
+            x_j = x_prev[j]
+            if not math.isfinite(x_j[0]):  # never initialised: only vision can start it
+                if names & _VISION_MASK:
+                    self._late_init(j, det, peer_det, rng)
                     used[j] = names
-                offset[m] = 0.0
-                inv_var[m] = 0.0
-                range_m[m] = 0.0
-                range_iv[m] = 0.0
                 continue
 
-            offset[m, 3], s_prior = self._prior(j, rel_vel, prev_rel_vel, dt)
-            inv_var[m, 3] = 1.0 / (s_prior * s_prior)
-            names.add(PRIOR)
-            vio = self._vio_block(frame, j, prediction=offset[m, 3])
+            prior, s_prior = self._prior(x_j, rel_vel, prev_rel_vel, dt)
+            names |= _PRIOR_BIT
+            vio = self._vio_block(own_pos, frame, j, prediction=prior)
             if vio is not None:
-                offset[m, 2], s_vio = vio
-                inv_var[m, 2] = 1.0 / (s_vio * s_vio)
-                names.add(VIO)
+                names |= _VIO_BIT
             rows.append(j)
             used[j] = names
+            x0 += x_j
+            offset += det[0] if det is not None else _ZERO3
+            offset += peer_det[0] if peer_det is not None else _ZERO3
+            offset += vio[0] if vio is not None else _ZERO3
+            offset += prior
+            inv_var.append(det[1] if det is not None else 0.0)
+            inv_var.append(peer_det[1] if peer_det is not None else 0.0)
+            inv_var.append(1.0 / (vio[1] * vio[1]) if vio is not None else 0.0)
+            inv_var.append(1.0 / (s_prior * s_prior))
+            range_m.append(rng if rng is not None else 0.0)
+            range_iv.append(self._range_inv_var if rng is not None else 0.0)
 
         if rows:
             m = len(rows)
             stack = BlockStack(
                 lin_sign=_SLOT_SIGN,
-                lin_offset=offset[:m],
-                lin_inv_var=inv_var[:m],
+                lin_offset=np.array(offset).reshape(m, len(_SLOTS), 3),
+                lin_inv_var=np.array(inv_var).reshape(m, len(_SLOTS)),
                 lin_robust=_SLOT_ROBUST,
-                range_m=range_m[:m],
-                range_inv_var=range_iv[:m],
+                range_m=np.array(range_m).reshape(m, 1),
+                range_inv_var=np.array(range_iv).reshape(m, 1),
             )
             sol = solve(
-                self._x[rows],
+                np.array(x0).reshape(m, 3),
                 stack,
                 huber_k=cfg.huber_k,
                 max_iterations=cfg.max_iterations,
                 tolerance_m=cfg.tolerance_m,
             )
-            self._x[rows] = sol.x
-            self._cov[rows] = sol.cov
+            index = self._neighbour_index if m == len(self._neighbours) else rows
+            self._x[index] = sol.x
+            self._cov[index] = sol.cov
         for j in self._neighbours:
-            names_j = used.get(j, set())
-            self._blocks[j] = frozenset(names_j)
-            if names_j & MEASUREMENT_BLOCKS:
+            names = used.get(j, 0)
+            self._blocks[j] = _BLOCK_SETS[names]
+            if names & _MEASUREMENT_MASK:
                 self._last_meas_t[j] = frame.t
         self._t_prev = frame.t
         return self.estimate()
@@ -352,7 +409,7 @@ class RelativeEstimator:
         targets = self._neighbours if j == self.self_index else [j]
         for k in targets:
             self._anchor_pending[k] = True
-            self._vio_offset[k] = np.nan
+            self._vio_offset[k] = _NAN3
         _log.info("estimator_vio_reanchor", self_index=self.self_index, peers=targets)
 
     def estimate(self) -> NDArray[np.float64]:
@@ -372,7 +429,7 @@ class RelativeEstimator:
             age_s=float(age),
             blocks_used=self._blocks[j],
             cov_ned=self._cov[j].copy(),
-            vio_anchored=bool(np.isfinite(self._vio_offset[j, 0])),
+            vio_anchored=math.isfinite(self._vio_offset[j][0]),
         )
 
     def stale(self) -> tuple[bool, ...]:
@@ -380,7 +437,7 @@ class RelativeEstimator:
         # == quality(j).stale for every neighbour, without building the NeighbourQuality objects
         t_prev, stale_after = self._t_prev, self.config.stale_after_s
         x0 = self._x[:, 0].tolist()
-        last = self._last_meas_t.tolist()
+        last = self._last_meas_t
         return tuple(
             False
             if j == self.self_index
@@ -403,87 +460,93 @@ class RelativeEstimator:
 
     # -- internals --------------------------------------------------------------------------
 
-    def _peer_velocity(self, frame: CleanFrame, j: int, dt: float) -> NDArray[np.float64] | None:
+    def _peer_velocity(self, frame: CleanFrame, j: int, dt: float) -> Vec | None:
         """j's velocity this frame (or its last one within the hold time); integrates its path."""
         if j in frame.peer_vel:
-            self._peer_vel[j] = frame.peer_vel[j]
+            vel = frame.peer_vel[j]
+            self._peer_vel[j] = vel.tolist()
+            self._peer_speed[j] = _norm(vel)
             self._peer_vel_t[j] = frame.t
-        if frame.t - self._peer_vel_t[j] > self.config.peer_velocity_hold_s:
+        if frame.t - self._peer_vel_t[j] > self._peer_velocity_hold_s:
             return None
-        vel: NDArray[np.float64] = self._peer_vel[j]
-        self._path_m[j] += math.sqrt(float(vel @ vel)) * dt
-        return vel
+        self._path_m[j] += self._peer_speed[j] * dt
+        return self._peer_vel[j]
 
     def _measurement_blocks(
-        self,
-        frame: CleanFrame,
-        j: int,
-        rel_vel: NDArray[np.float64] | None,
-        offset: NDArray[np.float64],
-        inv_var: NDArray[np.float64],
-        range_m: NDArray[np.float64],
-        range_iv: NDArray[np.float64],
-    ) -> set[str]:
-        """Fill row j's detection slots and range slot from the frame (ablations applied).
+        self, frame: CleanFrame, j: int, rel_vel: Vec | None
+    ) -> tuple[int, tuple[Vec, float] | None, tuple[Vec, float] | None, float | None]:
+        """Row j's blocks from the frame (ablations applied): ``(mask, detection,
+        peer_detection, range)``, a detection as ``(target, 1 / sigma^2)``, the range filtered.
 
         A detection captured ``age`` seconds before the frame is moved to the frame time with the
         relative velocity ``dv``: ``p_ij + dv age`` and ``p_ji - dv age``.
         """
-        cfg = self.config
-        names: set[str] = set()
-        if cfg.use_vision:
-            for slot, (name, source, sign) in enumerate(
-                ((DETECTION, frame.detections, 1.0), (PEER_DETECTION, frame.peer_detections, -1.0))
-            ):
-                if j in source:
-                    p, sigma, age = source[j]
-                    offset[slot] = p if rel_vel is None or age == 0.0 else p + sign * rel_vel * age
-                    inv_var[slot] = 1.0 / (sigma * sigma)
-                    names.add(name)
-        if cfg.use_uwb and j in frame.ranges:
+        names = 0
+        det = peer_det = None
+        rng = None
+        if self._use_vision:
+            if j in frame.detections:
+                det = _moved_detection(frame.detections[j], rel_vel, 1.0)
+                names |= _DETECTION_BIT
+            if j in frame.peer_detections:
+                peer_det = _moved_detection(frame.peer_detections[j], rel_vel, -1.0)
+                names |= _PEER_DETECTION_BIT
+        if self._use_uwb and j in frame.ranges:
             out = self._filters[j].push(frame.t, frame.ranges[j])
             if out.outlier:
                 self._checker.counts["range_outlier"] += 1
             elif out.filtered_m is not None:
-                range_m[0] = out.filtered_m
-                range_iv[0] = 1.0 / cfg.uwb_sigma_m**2
-                names.add(RANGE)
-        return names
+                rng = out.filtered_m
+                names |= _RANGE_BIT
+        return names, det, peer_det, rng
 
     def _prior(
-        self,
-        j: int,
-        rel_vel: NDArray[np.float64] | None,
-        prev_rel_vel: NDArray[np.float64],
-        dt: float,
-    ) -> tuple[NDArray[np.float64], float]:
+        self, x_prev: Vec, rel_vel: Vec | None, prev_rel_vel: Vec, dt: float
+    ) -> tuple[Vec, float]:
         """Motion-prior target ``x(k-1) + dv dt`` (trapezoid ``dv``) and its sigma, metres."""
         cfg = self.config
         if rel_vel is None:
-            return self._x[j].copy(), max(cfg.hold_sigma_mps * dt, cfg.prior_sigma_min_m)
-        mean_vel = 0.5 * (rel_vel + prev_rel_vel) if np.isfinite(prev_rel_vel[0]) else rel_vel
-        return self._x[j] + mean_vel * dt, max(cfg.prior_sigma_mps * dt, cfg.prior_sigma_min_m)
+            return x_prev, max(cfg.hold_sigma_mps * dt, cfg.prior_sigma_min_m)
+        v = rel_vel
+        if math.isfinite(prev_rel_vel[0]):
+            v = [
+                0.5 * (rel_vel[0] + prev_rel_vel[0]),
+                0.5 * (rel_vel[1] + prev_rel_vel[1]),
+                0.5 * (rel_vel[2] + prev_rel_vel[2]),
+            ]
+        target = [x_prev[0] + v[0] * dt, x_prev[1] + v[1] * dt, x_prev[2] + v[2] * dt]
+        return target, max(cfg.prior_sigma_mps * dt, cfg.prior_sigma_min_m)
 
     def _vio_block(
-        self, frame: CleanFrame, j: int, prediction: NDArray[np.float64]
-    ) -> tuple[NDArray[np.float64], float] | None:
+        self, own_pos: Vec | None, frame: CleanFrame, j: int, prediction: Vec
+    ) -> tuple[Vec, float] | None:
         """VIO target ``vio_j - vio_i + c_j`` and its drift-grown sigma; anchors a pending j."""
-        if frame.own_pos is None or j not in frame.peer_pos:
+        if own_pos is None or j not in frame.peer_pos:
             return None
-        vio_rel = frame.peer_pos[j] - frame.own_pos
+        p = frame.peer_pos[j].tolist()
+        vio_rel = [p[0] - own_pos[0], p[1] - own_pos[1], p[2] - own_pos[2]]
         if self._anchor_pending[j]:
-            self._anchor(j, prediction - vio_rel)
+            self._anchor(
+                j,
+                [
+                    prediction[0] - vio_rel[0],
+                    prediction[1] - vio_rel[1],
+                    prediction[2] - vio_rel[2],
+                ],
+            )
             return None
-        if not np.isfinite(self._vio_offset[j, 0]):
+        c = self._vio_offset[j]
+        if not math.isfinite(c[0]):
             return None
-        own_path = self._path_m[self.self_index] - self._path_at_anchor_m[j, 0]
-        peer_path = self._path_m[j] - self._path_at_anchor_m[j, 1]
+        own_at_anchor, peer_at_anchor = self._path_at_anchor_m[j]
+        own_path = self._path_m[self.self_index] - own_at_anchor
+        peer_path = self._path_m[j] - peer_at_anchor
         sigma = math.hypot(
             self.config.vio_sigma_m, self.config.vio_drift_rel * (own_path + peer_path)
         )
-        return vio_rel + self._vio_offset[j], sigma
+        return [vio_rel[0] + c[0], vio_rel[1] + c[1], vio_rel[2] + c[2]], sigma
 
-    def _anchor(self, j: int, offset_ned: NDArray[np.float64]) -> None:
+    def _anchor(self, j: int, offset_ned: Vec) -> None:
         self._vio_offset[j] = offset_ned
         self._anchor_pending[j] = False
         self._path_at_anchor_m[j] = (self._path_m[self.self_index], self._path_m[j])
@@ -514,7 +577,7 @@ class RelativeEstimator:
             f.peer_pos[j] - f.own_pos for f in frames if f.own_pos is not None and j in f.peer_pos
         ]
         if rel:
-            self._anchor(j, self._x[j] - np.mean(rel, axis=0))
+            self._anchor(j, (self._x[j] - np.mean(rel, axis=0)).tolist())
         else:
             self._anchor_pending[j] = True
 
@@ -589,12 +652,21 @@ class RelativeEstimator:
     def _late_init(
         self,
         j: int,
-        vision_offset: NDArray[np.float64],
-        vision_inv_var: NDArray[np.float64],
-        range_m: NDArray[np.float64],
-        range_iv: NDArray[np.float64],
+        det: tuple[Vec, float] | None,
+        peer_det: tuple[Vec, float] | None,
+        range_filtered_m: float | None,
     ) -> None:
-        """Initialise a neighbour unseen in the init window from this frame's vision (+ range)."""
+        """Initialise a neighbour unseen in the init window from this frame's vision (+ range):
+        the blocks of :meth:`_measurement_blocks`, ``(target, 1 / sigma^2)`` or None."""
+        vision_offset = np.array(
+            [det[0] if det is not None else _ZERO3, peer_det[0] if peer_det is not None else _ZERO3]
+        )
+        vision_inv_var = np.array(
+            [det[1] if det is not None else 0.0, peer_det[1] if peer_det is not None else 0.0]
+        )
+        ranged = range_filtered_m is not None
+        range_m = np.array([range_filtered_m if range_filtered_m is not None else 0.0])
+        range_iv = np.array([self._range_inv_var if ranged else 0.0])  # 0: no range block
         present = vision_inv_var > 0.0
         targets = np.where(_VISION_SIGN[:, None] < 0, vision_offset, -vision_offset)
         x0 = targets[present].mean(axis=0)

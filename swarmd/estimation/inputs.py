@@ -31,9 +31,9 @@ from swarmd.estimation.config import EstimatorConfig
 _log = structlog.get_logger(__name__)
 
 Vec3 = NDArray[np.float64]
-_add = np.add.reduce  # ndarray.sum / .all / .any without their Python wrappers (same reduction)
-_all = np.logical_and.reduce
-_any = np.logical_or.reduce
+# isinstance() classes, built once (a union written inline in the call is built on every call)
+_REAL = int | float | np.floating
+_SEQUENCE = (tuple, list)
 PosVel = tuple[ArrayLike, ArrayLike]
 
 
@@ -81,6 +81,16 @@ class InputChecker:
         self._n = n_drones
         self._cfg = config
         self.counts: Counter[str] = Counter()
+        # the limits, read once per checker (the config is frozen)
+        self._max_vio_position_m = config.max_vio_position_m
+        self._max_vio_speed_mps = config.max_vio_speed_mps
+        self._min_detection_m = config.min_detection_m
+        self._max_detection_m = config.max_detection_m
+        self._max_detection_age_s = config.max_detection_age_s
+        self._max_detection_lead_s = config.max_detection_lead_s
+        self._detection_sigma_min_m = config.detection_sigma_min_m
+        self._detection_sigma_rel = config.detection_sigma_rel
+        self._max_range_m = config.max_range_m
 
     def reject(self, kind: str, **context: Any) -> None:
         """Count one rejected item of ``kind`` and log it (rate-limited by powers of two)."""
@@ -90,6 +100,8 @@ class InputChecker:
             _log.warning("estimator_input_rejected", kind=kind, count=count, **context)
 
     def _peer_ok(self, j: object, what: str) -> bool:
+        if type(j) is int and 0 <= j < self._n and j != self._i:  # the common case, same verdict
+            return True
         if isinstance(j, bool) or not isinstance(j, int | np.integer) or not 0 <= j < self._n:
             self.reject(f"{what}_unknown_peer", peer=repr(j))
             return False
@@ -98,17 +110,19 @@ class InputChecker:
             return False
         return True
 
-    def _vec(self, value: object, what: str, peer: int | None) -> Vec3 | None:
+    def _vec(self, value: object, what: str, peer: int | None, part: str = "") -> Vec3 | None:
+        """``value`` as a finite float 3-vector, or None (rejected as ``{what}{part}_...``)."""
         try:
             arr = np.asarray(value, dtype=np.float64)
         except (TypeError, ValueError):
-            self.reject(f"{what}_malformed", peer=peer)
+            self.reject(f"{what}{part}_malformed", peer=peer)
             return None
         if arr.shape != (3,):
-            self.reject(f"{what}_malformed", peer=peer, shape=str(arr.shape))
+            self.reject(f"{what}{part}_malformed", peer=peer, shape=str(arr.shape))
             return None
-        if not bool(_all(np.isfinite(arr), axis=None)):
-            self.reject(f"{what}_nonfinite", peer=peer)
+        x, y, z = arr.tolist()  # == np.isfinite(arr).all(), without two ufunc calls
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
+            self.reject(f"{what}{part}_nonfinite", peer=peer)
             return None
         return arr
 
@@ -116,22 +130,23 @@ class InputChecker:
         if j not in sigmas:
             return default
         s = sigmas[j]
-        if isinstance(s, int | float | np.floating) and math.isfinite(s) and s > 0.0:
+        if isinstance(s, _REAL) and math.isfinite(s) and s > 0.0:
             return float(s)
         self.reject(f"{what}_sigma_invalid", peer=j)
         return default
 
     def _pos_vel(self, pv: object, what: str, peer: int | None) -> tuple[Vec3 | None, Vec3 | None]:
         """Position and velocity, each checked on its own (a lost position keeps the velocity)."""
-        if not isinstance(pv, tuple | list) or len(pv) != 2:
+        if not isinstance(pv, _SEQUENCE) or len(pv) != 2:
             self.reject(f"{what}_malformed", peer=peer)
             return None, None
-        pos = self._vec(pv[0], f"{what}_pos", peer)
-        vel = self._vec(pv[1], f"{what}_vel", peer)
-        if pos is not None and math.sqrt(float(pos @ pos)) > self._cfg.max_vio_position_m:
+        pos = self._vec(pv[0], what, peer, "_pos")
+        vel = self._vec(pv[1], what, peer, "_vel")
+        # |v| as np.linalg.norm(v) computes it: sqrt(v.dot(v)), the same BLAS dot
+        if pos is not None and math.sqrt(pos.dot(pos)) > self._max_vio_position_m:
             self.reject(f"{what}_pos_absurd", peer=peer)
             pos = None
-        if vel is not None and math.sqrt(float(vel @ vel)) > self._cfg.max_vio_speed_mps:
+        if vel is not None and math.sqrt(vel.dot(vel)) > self._max_vio_speed_mps:
             self.reject(f"{what}_vel_absurd", peer=peer)
             vel = None
         return pos, vel
@@ -148,27 +163,27 @@ class InputChecker:
         p = self._vec(value, what, j)
         if p is None:
             return None
-        dist = math.sqrt(float(p @ p))  # == np.linalg.norm(p)
-        if not self._cfg.min_detection_m <= dist <= self._cfg.max_detection_m:
+        dist = math.sqrt(p.dot(p))  # == np.linalg.norm(p)
+        if not self._min_detection_m <= dist <= self._max_detection_m:
             self.reject(f"{what}_out_of_range", peer=j, distance_m=dist)
             return None
         age = 0.0
         if j in times:
             t_meas = times[j]
-            if not isinstance(t_meas, int | float | np.floating) or not math.isfinite(t_meas):
+            if not isinstance(t_meas, _REAL) or not math.isfinite(t_meas):
                 self.reject(f"{what}_time_invalid", peer=j)
                 return None
             age = t - float(t_meas)
-            if age > self._cfg.max_detection_age_s or age < -self._cfg.max_detection_lead_s:
+            if age > self._max_detection_age_s or age < -self._max_detection_lead_s:
                 self.reject(f"{what}_time_out_of_window", peer=j, age_s=age)
                 return None
             age = max(age, 0.0)
-        default = max(self._cfg.detection_sigma_min_m, self._cfg.detection_sigma_rel * dist)
+        default = max(self._detection_sigma_min_m, self._detection_sigma_rel * dist)
         return p, self._sigma(sigmas, j, what, default), age
 
     def check(self, inp: EstimatorInput) -> CleanFrame | None:
         """Validate ``inp`` item by item; None when the frame itself is unusable (bad ``t``)."""
-        if not isinstance(inp.t, int | float | np.floating) or not math.isfinite(inp.t):
+        if not isinstance(inp.t, _REAL) or not math.isfinite(inp.t):
             self.reject("frame_time_nonfinite")
             return None
         frame = CleanFrame(float(inp.t), None, None, {}, {}, {}, {}, {})
@@ -203,11 +218,11 @@ class InputChecker:
         for j, d in inp.ranges.items():
             if not self._peer_ok(j, "range"):
                 continue
-            if not isinstance(d, int | float | np.floating) or isinstance(d, bool):
+            if not isinstance(d, _REAL) or isinstance(d, bool):
                 self.reject("range_malformed", peer=int(j))
             elif not math.isfinite(d):
                 self.reject("range_nonfinite", peer=int(j))
-            elif not 0.0 <= d <= self._cfg.max_range_m:
+            elif not 0.0 <= d <= self._max_range_m:
                 self.reject("range_out_of_range", peer=int(j), range_m=float(d))
             else:
                 frame.ranges[int(j)] = float(d)

@@ -54,6 +54,10 @@ class RangeFilterOutput:
     outlier: bool
 
 
+_PENDING = RangeFilterOutput(None, False)  # the value-less outputs (frozen: shared)
+_REJECTED = RangeFilterOutput(None, True)
+
+
 @lru_cache(maxsize=64)
 def _endpoint_coeffs(window: int, polyorder: int) -> NDArray[np.float64]:
     """Savitzky-Golay coefficients for the newest sample of a regular window (causal end point)."""
@@ -81,11 +85,18 @@ def polyfit_value_at(
 
     Times are centred on ``t_eval`` and scaled by the window span for conditioning.
     """
+    return _polyfit_value_at(times_s.tolist(), values.tolist(), t_eval_s, polyorder)
+
+
+def _polyfit_value_at(
+    times_s: list[float], values: list[float], t_eval_s: float, polyorder: int
+) -> float:
+    """:func:`polyfit_value_at` on lists of floats (the filter keeps its window in deques)."""
     order = min(polyorder, len(times_s) - 1)
     span = float(times_s[-1] - times_s[0]) or 1.0
     if order == 1:  # the default: the 2x2 normal equations in closed form
         s0 = s1 = s2 = b0 = b1 = 0.0
-        for t, v in zip(times_s.tolist(), values.tolist(), strict=True):
+        for t, v in zip(times_s, values, strict=True):
             u = (t - t_eval_s) / span
             s0 += 1.0
             s1 += u
@@ -95,15 +106,25 @@ def polyfit_value_at(
         det = s0 * s2 - s1 * s1
         if det > 0.0:
             return (s2 * b0 - s1 * b1) / det
-    tau = (times_s - t_eval_s) / span
+    tau = (np.array(times_s, dtype=np.float64) - t_eval_s) / span
     vander = np.vander(tau, order + 1, increasing=True)
-    coef = np.linalg.solve(vander.T @ vander, vander.T @ values)
+    coef = np.linalg.solve(vander.T @ vander, vander.T @ np.array(values, dtype=np.float64))
     return float(coef[0])
 
 
-def _grid_position(times: list[float], t_s: float) -> float | None:
-    """``t_s`` in units of the window's sample spacing from its first sample, or None if the
-    window is not a regular grid (within ``_UNIFORM_TOLERANCE`` of a spacing)."""
+def _polyval(u: float, coef: list[float]) -> float:
+    """``sum_k coef[k] u^k`` by Horner's rule, the operations of
+    ``numpy.polynomial.polynomial.polyval`` on a float."""
+    value = coef[-1] + u * 0.0
+    for c in reversed(coef[:-1]):
+        value = c + value * u
+    return value
+
+
+def _regular_grid(times: list[float]) -> tuple[float, float] | None:
+    """``(t0, dt)``: the window's first time and sample spacing, or None if the window is not a
+    regular grid (within ``_UNIFORM_TOLERANCE`` of a spacing). A time ``t`` is ``(t - t0) / dt``
+    spacings from the first sample."""
     n = len(times)
     t0 = times[0]
     dt = (times[-1] - t0) / (n - 1)
@@ -111,9 +132,10 @@ def _grid_position(times: list[float], t_s: float) -> float | None:
         return None
     tol = _UNIFORM_TOLERANCE * dt
     for k in range(1, n - 1):
-        if abs(times[k] - (t0 + k * dt)) > tol:
+        err = times[k] - (t0 + k * dt)
+        if err > tol or err < -tol:  # abs(err) > tol, without the call
             return None
-    return (t_s - t0) / dt
+    return t0, dt
 
 
 class RangeFilter:
@@ -129,6 +151,10 @@ class RangeFilter:
         self._residuals: deque[float] = deque(maxlen=n)
         self._last_t: float | None = None
         self._consecutive_rejects = 0
+        # _regular_grid of the accepted window, while _grid_known: the window a sample is gated
+        # against is the one the previous accepted sample was smoothed over
+        self._grid: tuple[float, float] | None = None
+        self._grid_known = False
         self.accepted = 0
         self.rejected = 0
         self.last_filtered_m: float | None = None
@@ -141,6 +167,7 @@ class RangeFilter:
         self._residuals.clear()
         self._last_t = None
         self._consecutive_rejects = 0
+        self._grid_known = False
         self.last_filtered_m = None
 
     @property
@@ -164,11 +191,11 @@ class RangeFilter:
 
         tracking = len(self._d) >= cfg.polyorder + 2
         if tracking:
-            reference = self._fit_value(t_s)
+            reference = self._fit_value(list(self._t), t_s)
             spread = _mad(self._residuals) if len(self._residuals) >= _MIN_ACQUIRE else 0.0
         else:
             if len(self._raw) < _MIN_ACQUIRE:
-                return RangeFilterOutput(None, False)
+                return _PENDING
             reference = _median(self._raw)
             spread = _mad(self._raw)
         gate = max(cfg.min_gate_m, cfg.mad_gate * _MAD_TO_SIGMA * spread)
@@ -183,42 +210,52 @@ class RangeFilter:
             self._residuals.append(raw_m - reference)
         self._t.append(t_s)
         self._d.append(raw_m)
+        self._grid_known = False
         self.accepted += 1
-        if not self.ready:
-            return RangeFilterOutput(None, False)
+        if len(self._d) < cfg.window:  # not self.ready
+            return _PENDING
         value = self._smoothed()
         self.last_filtered_m = value
         return RangeFilterOutput(value, False)
 
+    def _window_grid(self, times: list[float]) -> tuple[float, float] | None:
+        """:func:`_regular_grid` of the accepted window ``times`` (``list(self._t)``), cached."""
+        if not self._grid_known:
+            self._grid = _regular_grid(times)
+            self._grid_known = True
+        return self._grid
+
     def _smoothed(self) -> float:
         """SG end-point value of the (full) window: scipy's coefficients on a regular grid."""
         times = list(self._t)
-        if _grid_position(times, times[-1]) is not None:
+        if self._window_grid(times) is not None:
             coeffs = _endpoint_coeffs(self._cfg.window, self._cfg.polyorder)
-            return float(coeffs @ np.fromiter(self._d, np.float64, len(self._d)))
-        return self._fit_value(times[-1])
+            return float(coeffs.dot(np.fromiter(self._d, np.float64, len(self._d))))  # == @
+        return _polyfit_value_at(times, list(self._d), times[-1], self._cfg.polyorder)
 
-    def _fit_value(self, t_s: float) -> float:
-        """The window's least-squares polynomial evaluated at ``t_s`` (inside or just after it)."""
-        times = list(self._t)
+    def _fit_value(self, times: list[float], t_s: float) -> float:
+        """The window's least-squares polynomial evaluated at ``t_s`` (inside or just after it);
+        ``times`` is ``list(self._t)``."""
+        grid = self._window_grid(times)
+        if grid is None:
+            return _polyfit_value_at(times, list(self._d), t_s, self._cfg.polyorder)
+        t0, dt = grid
         values = np.fromiter(self._d, np.float64, len(self._d))
-        u = _grid_position(times, t_s)
-        if u is None:
-            return polyfit_value_at(np.asarray(times), values, t_s, self._cfg.polyorder)
-        coef = _grid_fit_matrix(len(times), self._cfg.polyorder) @ values
-        return float(np.polynomial.polynomial.polyval(u, coef))
+        coef = _grid_fit_matrix(len(times), self._cfg.polyorder).dot(values)  # == @, cheaper
+        return _polyval((t_s - t0) / dt, coef.tolist())
 
     def _reacquire(self) -> None:
         self._t.clear()
         self._d.clear()
         self._residuals.clear()
+        self._grid_known = False
         self._consecutive_rejects = 0
         _log.info("uwb_filter_reacquire", raw_median_m=_median(self._raw))
 
     def _reject(self, why: str, t_s: float, raw_m: float, **extra: float) -> RangeFilterOutput:
         self.rejected += 1
         _log.debug("uwb_sample_rejected", why=why, t_s=t_s, raw_m=raw_m, **extra)
-        return RangeFilterOutput(None, True)
+        return _REJECTED
 
 
 def _median(values: deque[float] | list[float]) -> float:

@@ -195,7 +195,8 @@ def solve(
     Raises:
         ValueError: a row has no linear block.
     """
-    if not bool((blocks.lin_inv_var.sum(axis=1) > 0.0).all()):
+    # == (lin_inv_var.sum(axis=1) > 0.0).all() (a NaN sum fails too), with one numpy call
+    if not all(s > 0.0 for s in _add(blocks.lin_inv_var, axis=1).tolist()):
         raise ValueError("every row needs at least one linear block (H would be singular)")
     f64 = np.float64
     x = np.array(x0, dtype=f64, order="C", copy=True)
