@@ -27,27 +27,60 @@ Vec3 = NDArray[np.float64]
 Mat3 = NDArray[np.float64]
 
 
+# The matrices below are built from one flat tuple (a single numpy call; nested lists make numpy
+# discover the shape first), laid out row by row.
+
+
 def rot_x(angle_rad: float) -> Mat3:
     """Rotation matrix about x by ``angle_rad`` (right-handed)."""
     c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+    return np.array((
+        1.0, 0.0, 0.0,
+        0.0, c, -s,
+        0.0, s, c,
+    )).reshape(3, 3)  # fmt: skip
 
 
 def rot_y(angle_rad: float) -> Mat3:
     """Rotation matrix about y by ``angle_rad`` (right-handed)."""
     c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    return np.array((
+        c, 0.0, s,
+        0.0, 1.0, 0.0,
+        -s, 0.0, c,
+    )).reshape(3, 3)  # fmt: skip
 
 
 def rot_z(angle_rad: float) -> Mat3:
     """Rotation matrix about z by ``angle_rad`` (right-handed; in NED, positive = clockwise from above)."""
     c, s = math.cos(angle_rad), math.sin(angle_rad)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return np.array((
+        c, -s, 0.0,
+        s, c, 0.0,
+        0.0, 0.0, 1.0,
+    )).reshape(3, 3)  # fmt: skip
 
 
 def r_ned_frd(roll_rad: float, pitch_rad: float, yaw_rad: float) -> Mat3:
-    """Body FRD -> local NED rotation for PX4 Euler angles (z-y-x intrinsic): ``v_ned = R @ v_frd``."""
-    return rot_z(yaw_rad) @ rot_y(pitch_rad) @ rot_x(roll_rad)
+    """Body FRD -> local NED rotation for PX4 Euler angles (z-y-x intrinsic): ``v_ned = R @ v_frd``.
+
+    ``R = Rz(yaw) @ Ry(pitch) @ Rx(roll)``, multiplied out (``c``/``s``: cosine/sine of roll ``r``,
+    pitch ``p``, yaw ``y``)::
+
+        [ cy cp   cy sp sr - sy cr   cy sp cr + sy sr ]
+        [ sy cp   sy sp sr + cy cr   sy sp cr - cy sr ]
+        [ -sp     cp sr              cp cr            ]
+
+    (the product of :func:`rot_z`, :func:`rot_y`, :func:`rot_x` to rounding).
+    """
+    cr, sr = math.cos(roll_rad), math.sin(roll_rad)
+    cp, sp = math.cos(pitch_rad), math.sin(pitch_rad)
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array((
+        cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr,
+        sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr,
+        -sp, cp * sr, cp * cr,
+    )).reshape(3, 3)  # fmt: skip
 
 
 def ned_to_enu(v_ned: Vec3) -> Vec3:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import structlog
@@ -54,7 +55,10 @@ class DynamixelBus:
     to ``retries`` times; a status packet whose error field flags the instruction raises
     :class:`ServoStatusError` at once (it would fail again). Transactions are serialised by a lock.
     The timeout runs on the injected ``clock`` (:func:`swarmd.runtime.clock.wait_for`: the same
-    in flight and in virtual time), which also stamps the health counters.
+    in flight and in virtual time), which also stamps the health counters. A link that can hand
+    over its received bytes without waiting (``receive_nowait() -> bytes``, the simulated one) is
+    read at once after the send: a reply already complete is taken without arming the timeout,
+    exactly what the timed wait would return; anything less goes on through the timed wait.
     """
 
     def __init__(
@@ -76,6 +80,7 @@ class DynamixelBus:
         self.health = BusHealth()
         self._framer: Framer = codec.framer()
         self._lock = asyncio.Lock()
+        self._poll: Callable[[], bytes] | None = getattr(link, "receive_nowait", None)
 
     async def transact(
         self, packet: InstructionPacket, *, n_params: int | None = None
@@ -85,14 +90,18 @@ class DynamixelBus:
         wire = self.codec.encode_instruction(packet)
         h = self.health
         h.requests += 1
-        last: ServoError = ServoTimeoutError(f"servo {packet.id}: no reply")
+        last: ServoError | None = None
         async with self._lock:
             for attempt in range(self.retries + 1):
                 h.tries += 1
                 self._framer.clear()
                 try:
                     await self.link.send(wire)
-                    status = await wait_for(self.clock, self._receive(packet.id), self.timeout_s)
+                    status = self._received(packet.id)
+                    if status is None:
+                        status = await wait_for(
+                            self.clock, self._receive(packet.id), self.timeout_s
+                        )
                 except TimeoutError:
                     h.timeouts += 1
                     last = ServoTimeoutError(
@@ -125,8 +134,22 @@ class DynamixelBus:
                     log.debug("servo_retry_ok", servo=packet.id, attempt=attempt)
                 return status
         h.failed += 1
+        if last is None:  # no attempt at all (retries set below 0 after construction)
+            last = ServoTimeoutError(f"servo {packet.id}: no reply")
         log.warning("servo_request_failed", servo=packet.id, error=str(last))
         raise last
+
+    def _received(self, servo_id: int) -> StatusPacket | None:
+        """The addressed status from the bytes already received, without waiting (else ``None``:
+        :meth:`_receive` goes on from what this fed to the framer)."""
+        if self._poll is None:
+            return None
+        self._framer.feed(self._poll())
+        while (status := self._framer.next_status()) is not None:
+            if status.id == servo_id:
+                return status
+            self.health.protocol_errors += 1
+        return None
 
     async def _receive(self, servo_id: int) -> StatusPacket:
         while True:

@@ -121,7 +121,7 @@ class DynamixelServo:
         status = await self.bus.read(self.id, self._state_start, self._state_len)
         pos = self._slice(status, self.model.present_position)
         moving = self._slice(status, self.model.moving)
-        hw = await self._alert_bits(status)
+        hw = await self._alert_bits(status) if self.bus.codec.is_hardware_alert(status.error) else 0
         text = describe_hardware_error(hw, self.model.protocol) if hw else ""
         return ServoState(self.tick_to_angle(pos), bool(moving), hw, text)
 
@@ -149,7 +149,9 @@ class DynamixelServo:
 
     async def _write(self, reg: Register, value: int) -> None:
         status = await self.bus.write(self.id, reg.address, reg.encode(value))
-        if bits := await self._alert_bits(status):
+        if self.bus.codec.is_hardware_alert(status.error) and (
+            bits := await self._alert_bits(status)
+        ):
             self._raise_hw(bits)
 
     def _raise_hw(self, bits: int) -> None:

@@ -75,6 +75,14 @@ class SimulatedLink:
         while not self._rx:
             self._ready.clear()
             await self._ready.wait()
+        return self.receive_nowait()
+
+    def receive_nowait(self) -> bytes:
+        """What has been received so far (``b""`` if nothing), without waiting.
+
+        :class:`~swarmd.servo.bus.DynamixelBus` takes a reply complete here at once, without
+        :meth:`receive`: a subclass that delays or alters :meth:`receive` must override this too.
+        """
         data = bytes(self._rx)
         self._rx.clear()
         return data

@@ -78,8 +78,8 @@ def pointing_input(
         est = np.asarray(estimate_rel_ned, dtype=np.float64)
         if est.shape != rel.shape:
             raise ValueError(f"estimate is {est.shape}, formation is {rel.shape}")
-        known = np.all(np.isfinite(est), axis=1)
-        rel[known] = est[known]
+        known = np.isfinite(est).all(axis=1, keepdims=True)  # (N, 1): rows to take
+        np.copyto(rel, est, where=known)
     return PointingInput(peer, own_yaw_rad, rel)
 
 
@@ -188,6 +188,6 @@ class PointingController:
         if not 0 <= peer < rel.shape[0] or not math.isfinite(inp.own_yaw_rad):
             return None
         row = rel[peer]
-        if not np.all(np.isfinite(row)) or math.hypot(row[0], row[1]) < 1e-6:
+        if not np.isfinite(row).all() or math.hypot(row[0], row[1]) < 1e-6:
             return None
         return camera_yaw_body_rad(inp.own_yaw_rad, row) - self.mount_yaw_rad

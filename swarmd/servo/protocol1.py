@@ -84,6 +84,8 @@ class Framer1:
     def _next_frame(self) -> tuple[int, int, bytes] | None:
         buf = self._buf
         while True:
+            if not buf:
+                return None
             start = buf.find(HEADER)
             if start < 0:
                 keep = 1 if buf[-1:] == b"\xff" else 0

@@ -32,6 +32,7 @@ HEADER = b"\xff\xff\xfd\x00"
 _PATTERN = b"\xff\xff\xfd"
 ALERT_BIT = 0x80
 MAX_LENGTH = 1024  # longest LEN a frame may claim before it is treated as garbage
+_STATUS = int(Instruction.STATUS)  # a plain int: compared per frame
 
 _ERROR_NAMES = {
     1: "result fail",
@@ -98,7 +99,7 @@ def unstuff(stuffed: bytes) -> bytes:
 
 
 def _frame(servo_id: int, payload: bytes) -> bytes:
-    body = stuff(payload)
+    body = stuff(payload) if _PATTERN in payload else payload
     length = len(body) + 2
     if length > MAX_LENGTH:
         raise ValueError(f"packet too long: LEN {length} > {MAX_LENGTH}")
@@ -120,7 +121,7 @@ def encode_status(packet: StatusPacket) -> bytes:
     check_id(packet.id)
     if not 0 <= packet.error <= 0xFF:
         raise ValueError(f"error must be one byte, got {packet.error}")
-    return _frame(packet.id, bytes((Instruction.STATUS, packet.error)) + packet.params)
+    return _frame(packet.id, bytes((_STATUS, packet.error)) + packet.params)
 
 
 def describe_error(error: int) -> str:
@@ -166,6 +167,8 @@ class Framer2:
         """The next CRC-valid frame as (id, unstuffed instruction+params), or ``None`` if incomplete."""
         buf = self._buf
         while True:
+            if not buf:
+                return None
             start = buf.find(HEADER)
             if start < 0:
                 keep = 3 if len(buf) >= 3 else len(buf)  # a header may straddle the next read
@@ -177,7 +180,8 @@ class Framer2:
             if start:
                 self.garbage_bytes += start
                 del buf[:start]
-            if len(buf) < 7:
+            n = len(buf)
+            if n < 7:
                 return None
             length = buf[5] | (buf[6] << 8)
             if length < 3 or length > MAX_LENGTH or buf[4] in (0xFD, 0xFF):
@@ -186,20 +190,23 @@ class Framer2:
                 continue
             total = 7 + length
             # Stuffing keeps the header out of a frame's body: one there means LEN was corrupt.
-            inner = buf.find(HEADER, 4, min(len(buf), total - 2))
+            inner = buf.find(HEADER, 4, min(n, total - 2))
             if inner >= 0:
                 self.garbage_bytes += inner
                 del buf[:inner]
                 raise FrameCorruptError("a header inside a protocol 2.0 frame: corrupt length")
-            if len(buf) < total:
+            if n < total:
                 return None
-            crc = buf[total - 2] | (buf[total - 1] << 8)
-            if crc16(memoryview(buf)[4 : total - 2], _HEADER_CRC) != crc:  # buf starts at HEADER
+            end = total - 2
+            crc = buf[end] | (buf[end + 1] << 8)
+            if crc16(memoryview(buf)[4:end], _HEADER_CRC) != crc:  # buf starts at HEADER
                 del buf[:1]
                 self.garbage_bytes += 1
                 raise FrameCorruptError(f"CRC mismatch in a {total}-byte protocol 2.0 frame")
             servo_id = buf[4]
-            payload = unstuff(bytes(buf[7 : total - 2]))
+            payload = bytes(buf[7:end])
+            if buf.find(_PATTERN, 7, end) >= 0:
+                payload = unstuff(payload)
             del buf[:total]
             return servo_id, payload
 
@@ -207,7 +214,7 @@ class Framer2:
         """The next complete status packet, or ``None`` (raises :class:`FrameCorruptError`)."""
         while (frame := self._next_frame()) is not None:
             servo_id, payload = frame
-            if payload[0] != Instruction.STATUS or len(payload) < 2:
+            if payload[0] != _STATUS or len(payload) < 2:
                 self.foreign_frames += 1
                 continue
             return StatusPacket(servo_id, payload[1], payload[2:])
@@ -217,7 +224,7 @@ class Framer2:
         """The next complete instruction packet, or ``None`` (raises :class:`FrameCorruptError`)."""
         while (frame := self._next_frame()) is not None:
             servo_id, payload = frame
-            if payload[0] == Instruction.STATUS:
+            if payload[0] == _STATUS:
                 self.foreign_frames += 1
                 continue
             return InstructionPacket(servo_id, payload[0], payload[1:])

@@ -35,6 +35,10 @@ FIRMWARE_VERSION = 45
 _ERR2_INSTRUCTION, _ERR2_DATA_LENGTH, _ERR2_DATA_LIMIT, _ERR2_ACCESS = 2, 5, 6, 7
 _ERR1_ANGLE_LIMIT, _ERR1_RANGE, _ERR1_INSTRUCTION = 0x02, 0x08, 0x40
 TABLE_SIZE = 256
+# instruction codes as plain ints (compared per packet; an IntEnum member costs a lookup)
+_PING, _READ, _WRITE, _REBOOT = (
+    int(i) for i in (Instruction.PING, Instruction.READ, Instruction.WRITE, Instruction.REBOOT)
+)
 
 
 def codec_for(model: ServoModel) -> Codec:
@@ -127,7 +131,7 @@ class SimulatedServo:
         """Consume received bytes at time ``t``; return the bytes the servo sends back."""
         self.advance(t)
         self._framer.feed(data)
-        out = bytearray()
+        out = b""
         while True:
             try:
                 packet = self._framer.next_instruction()
@@ -141,12 +145,14 @@ class SimulatedServo:
             reply = self._execute(packet)
             if reply is None or packet.id == BROADCAST_ID or self.muted:
                 continue
-            wire = bytearray(self.codec.encode_status(reply))
+            wire = self.codec.encode_status(reply)
             if self.corrupt_replies > 0:
                 self.corrupt_replies -= 1
-                wire[-3] ^= 0x5A
-            out += wire
-        return bytes(out)
+                corrupted = bytearray(wire)
+                corrupted[-3] ^= 0x5A
+                wire = bytes(corrupted)
+            out = out + wire if out else wire
+        return out
 
     def _status(self, error: int = 0, params: bytes = b"") -> StatusPacket:
         if self.hardware_error:
@@ -156,23 +162,23 @@ class SimulatedServo:
     def _execute(self, packet: InstructionPacket) -> StatusPacket | None:
         p2 = self.model.protocol == 2
         inst, params = packet.instruction, packet.params
-        if inst == Instruction.PING:
+        if inst == _PING:
             if p2:
                 number = self._get(Register(0, 2))
                 return self._status(
                     params=number.to_bytes(2, "little") + bytes((FIRMWARE_VERSION,))
                 )
             return self._status()
-        if inst == Instruction.REBOOT and p2:
+        if inst == _REBOOT and p2:
             self.hardware_error = 0
             self._put(self.model.torque_enable, 0)
             return self._status()
-        if inst in (Instruction.READ, Instruction.WRITE):
+        if inst in (_READ, _WRITE):
             alen = 2 if p2 else 1
-            if len(params) < alen + (2 if p2 and inst == Instruction.READ else 1):
+            if len(params) < alen + (2 if p2 and inst == _READ else 1):
                 return self._status(_ERR2_DATA_LENGTH if p2 else _ERR1_RANGE)
             address = int.from_bytes(params[:alen], "little")
-            if inst == Instruction.READ:
+            if inst == _READ:
                 length = int.from_bytes(params[alen:], "little")
                 return self._read(address, length)
             return self._write(address, params[alen:])
@@ -211,7 +217,10 @@ class SimulatedServo:
         return self._status()
 
     def _get(self, reg: Register) -> int:
-        return reg.decode(bytes(self._table[reg.address : reg.address + reg.size]))
+        data = self._table[reg.address : reg.address + reg.size]
+        if len(data) != reg.size:  # past the table's end: the register's own error
+            return reg.decode(bytes(data))
+        return int.from_bytes(data, "little", signed=reg.signed)
 
     def _put(self, reg: Register, value: int) -> None:
         self._table[reg.address : reg.address + reg.size] = reg.encode(value)

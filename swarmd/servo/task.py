@@ -44,6 +44,9 @@ class ServoHealth(enum.Enum):
     HARDWARE_FAULT = "hardware_fault"
 
 
+_RECOVERING = (ServoHealth.DEGRADED, ServoHealth.STARTING, ServoHealth.UNRESPONSIVE)
+
+
 @dataclass(frozen=True, slots=True)
 class ServoStatus:
     """Health of the servo at ``t`` (a stamped datum for a :class:`Topic`)."""
@@ -188,8 +191,7 @@ class ServoTask:
             hardware_error=state.hardware_error,
         )
         self.readings.publish(reading, t1)
-        recovering = (ServoHealth.DEGRADED, ServoHealth.STARTING, ServoHealth.UNRESPONSIVE)
-        if self._initialised and not state.hardware_error and self.health in recovering:
+        if self._initialised and not state.hardware_error and self.health in _RECOVERING:
             self._set(ServoHealth.OK)
         return state
 

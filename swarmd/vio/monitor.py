@@ -43,6 +43,19 @@ class OdometryReading:
     reset: bool = False  # the source itself reports an origin reset
 
 
+def _is_vec3(v: object) -> bool:
+    """True for a float64 numpy 3-vector (the readings' usual form, checked on Python floats)."""
+    return type(v) is np.ndarray and v.shape == (3,) and v.dtype == np.float64
+
+
+def _all_finite(v: Vec3) -> bool:
+    """``np.isfinite(v).all()``, on Python floats for a float64 3-vector."""
+    if _is_vec3(v):
+        x, y, z = v.tolist()
+        return math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
+    return bool(np.isfinite(v).all())
+
+
 class VioMonitor:
     """Health classification and jump/reset detection over a stream of readings. Pure."""
 
@@ -78,7 +91,8 @@ class VioMonitor:
         self._last_t = r.t
         usable = (
             r.confidence > 0.0
-            and bool(np.isfinite(r.pos_ned).all() and np.isfinite(r.vel_ned).all())
+            and _all_finite(r.pos_ned)
+            and _all_finite(r.vel_ned)
             and math.isfinite(r.roll_rad + r.pitch_rad + r.yaw_rad + r.confidence)
         )
         if not usable:
@@ -106,6 +120,12 @@ class VioMonitor:
         dt = r.t - prev.t
         if dt > self.max_gap_s:
             return True  # continuity cannot be checked across the gap
+        if _is_vec3(r.pos_ned) and _is_vec3(prev.pos_ned) and _is_vec3(prev.vel_ned):
+            # |p - (p_prev + v_prev dt)| on floats: the same element-wise operations as below
+            (px, py, pz), (qx, qy, qz) = r.pos_ned.tolist(), prev.pos_ned.tolist()
+            vx, vy, vz = prev.vel_ned.tolist()
+            dx, dy, dz = px - (qx + vx * dt), py - (qy + vy * dt), pz - (qz + vz * dt)
+            return math.sqrt(dx * dx + dy * dy + dz * dz) > self.jump_threshold_m
         predicted = prev.pos_ned + prev.vel_ned * dt
         return float(np.linalg.norm(r.pos_ned - predicted)) > self.jump_threshold_m
 

@@ -29,6 +29,17 @@ _all = np.logical_and.reduce
 _any = np.logical_or.reduce
 
 
+_TWO_PI = 2 * math.pi
+
+
+def _all_floats(values: tuple[object, ...]) -> bool:
+    """Every item is a Python ``float`` (a plain loop: cheaper than ``all()`` over a generator)."""
+    for v in values:  # noqa: SIM110
+        if type(v) is not float:
+            return False
+    return True
+
+
 class HistoryError(LookupError):
     """The requested time is not covered by the history."""
 
@@ -53,6 +64,7 @@ class TimeHistory:
         self.max_extrapolation_s = max_extrapolation_s
         self._angle = np.zeros(width, dtype=bool)
         self._angle[list(angle_columns)] = True
+        self._angle_flags: tuple[bool, ...] = tuple(self._angle.tolist())  # per column, for _blend
         self._t = np.empty(2 * capacity)
         self._x = np.empty((2 * capacity, width))
         self._start = 0
@@ -74,8 +86,14 @@ class TimeHistory:
     def push(self, t: float, values: Sequence[float] | Array) -> bool:
         """Append a sample; ``False`` (and counted in :attr:`rejected`) if it is not finite or
         not newer than the last one."""
-        x = np.asarray(values, dtype=np.float64).reshape(-1)
-        if x.shape != (self.width,) or not math.isfinite(t) or not _all(np.isfinite(x), axis=None):
+        if type(values) is tuple and len(values) == self.width and _all_floats(values):
+            # the common case (push_attitude): checked on the floats, stored row as given
+            x: Sequence[float] | Array = values
+            finite = all(map(math.isfinite, values))
+        else:
+            x = np.asarray(values, dtype=np.float64).reshape(-1)
+            finite = x.shape == (self.width,) and bool(_all(np.isfinite(x), axis=None))
+        if not finite or not math.isfinite(t):
             self.rejected += 1
             return False
         if self._end > self._start and t <= self._last_t:
@@ -95,13 +113,20 @@ class TimeHistory:
         return True
 
     def _blend(self, a: Array, b: Array, w: float) -> Array:
-        d = b - a
-        if self._angle.any():
-            d[self._angle] = (d[self._angle] + math.pi) % (2 * math.pi) - math.pi
-        out = a + w * d
-        if self._angle.any():
-            out[self._angle] = [wrap_pi(float(v)) for v in out[self._angle]]
-        return out
+        """``a + w (b - a)`` per column; angle columns along the shorter arc, wrapped to [-pi, pi).
+
+        Computed on Python floats, column by column: the same IEEE operations as the array form
+        (``%`` is the floor modulo of ``np.remainder``), so the result is identical.
+        """
+        out = []
+        for ak, bk, angle in zip(a.tolist(), b.tolist(), self._angle_flags, strict=True):
+            d = bk - ak
+            if angle:
+                d = (d + math.pi) % _TWO_PI - math.pi
+                out.append(wrap_pi(ak + w * d))
+            else:
+                out.append(ak + w * d)
+        return np.array(out)
 
     def at(self, t: float) -> Array:
         """The signal at time ``t`` (see the module docstring); raises :class:`HistoryError`."""
@@ -110,26 +135,31 @@ class TimeHistory:
             raise HistoryError("history is empty")
         ts = self._t[self._start : self._end]
         xs = self._x[self._start : self._end]
-        if not math.isfinite(t) or t < ts[0]:
-            raise HistoryError(f"t={t:.3f} s precedes the history (starts {ts[0]:.3f} s)")
-        if t > ts[-1]:
-            ahead = t - ts[-1]
+        first = float(ts[0])
+        if not math.isfinite(t) or t < first:
+            raise HistoryError(f"t={t:.3f} s precedes the history (starts {first:.3f} s)")
+        last = self._last_t  # = ts[-1]
+        if t > last:
+            ahead = t - last
             if ahead > self.max_extrapolation_s:
                 raise HistoryError(
                     f"t={t:.3f} s is {ahead * 1e3:.0f} ms past the newest sample "
                     f"(limit {self.max_extrapolation_s * 1e3:.0f} ms)"
                 )
-            if n == 1 or ts[-1] - ts[-2] > self.max_gap_s:
+            if n == 1:
                 return np.array(xs[-1], dtype=np.float64)
-            w = (t - ts[-2]) / (ts[-1] - ts[-2])
-            return self._blend(xs[-2].copy(), xs[-1].copy(), float(w))
+            before = float(ts[-2])
+            if last - before > self.max_gap_s:
+                return np.array(xs[-1], dtype=np.float64)
+            return self._blend(xs[-2], xs[-1], (t - before) / (last - before))
         k = int(np.searchsorted(ts, t, side="right")) - 1
-        if k == n - 1 or ts[k] == t:
+        tk = float(ts[k])
+        if k == n - 1 or tk == t:
             return np.array(xs[k], dtype=np.float64)
-        gap = ts[k + 1] - ts[k]
+        gap = float(ts[k + 1]) - tk
         if gap > self.max_gap_s:
             raise HistoryError(f"t={t:.3f} s falls in a {gap * 1e3:.0f} ms gap of the history")
-        return self._blend(xs[k].copy(), xs[k + 1].copy(), float((t - ts[k]) / gap))
+        return self._blend(xs[k], xs[k + 1], (t - tk) / gap)
 
 
 class ServoHistory(TimeHistory):
