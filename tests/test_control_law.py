@@ -353,8 +353,8 @@ def test_head_on_references_do_not_bring_the_drones_together() -> None:
             np.zeros((2, 3)),
         )
         rel = pos[None, :, :] - pos[:, None, :]
-        out = ctrl.command_batch([0, 1], pos, vel, ref, rel, w)
-        acc = out.acc_ned + KV * (out.vel_ned - vel)
+        outs = [ctrl.command(i, pos[i], vel[i], ref, rel[i], w) for i in range(2)]
+        acc = np.array([o.acc_ned + KV * (o.vel_ned - v) for o, v in zip(outs, vel, strict=True)])
         pos = pos + vel * dt + 0.5 * acc * dt**2
         vel = vel + acc * dt
         closest = min(closest, float(np.linalg.norm(pos[1] - pos[0])))

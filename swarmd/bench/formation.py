@@ -64,8 +64,6 @@ def _timings() -> list[dict[str, Any]]:
         w = observation_weights(n, None, "all")
         rel = sample.pos_ned - sample.pos_ned[0]
         pos, vel = sample.pos_ned[0] + 0.01, sample.vel_ned[0]
-        rel_all = sample.pos_ned[None, :, :] - sample.pos_ned[:, None, :]
-        idx = list(range(n))
         rows.append(
             {
                 "n": n,
@@ -74,12 +72,6 @@ def _timings() -> list[dict[str, Any]]:
                 "command_us": _per_call_us(
                     lambda c=ctrl, s=sample, r=rel, w=w, p=pos, v=vel: c.command(0, p, v, s, r, w),
                     2000,
-                ),
-                "command_batch_us": _per_call_us(
-                    lambda c=ctrl, s=sample, r=rel_all, w=w, i=idx: c.command_batch(
-                        i, s.pos_ned, s.vel_ned, s, r, w
-                    ),
-                    1000,
                 ),
             }
         )
@@ -130,11 +122,11 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"timing": timings, "stability": stability, "flights": flights}, indent=2))
         return 0
     print("per-call cost (single thread; the machine may be loaded)")
-    print(f"{'N':>3} {'build ms':>9} {'ref.at us':>10} {'command us':>11} {'batch us':>9}")
+    print(f"{'N':>3} {'build ms':>9} {'ref.at us':>10} {'command us':>11}")
     for r in timings:
         print(
             f"{r['n']:>3} {r['reference_build_ms']:>9.2f} {r['reference_at_us']:>10.1f} "
-            f"{r['command_us']:>11.1f} {r['command_batch_us']:>9.1f}"
+            f"{r['command_us']:>11.1f}"
         )
     print("\nlinear stability, default gains, every Laplacian mode lambda in [0, 2]")
     print(

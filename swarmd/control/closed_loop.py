@@ -9,7 +9,7 @@ simulator. Deterministic for a given seed. Per controller tick (period ``1/contr
    a drifted VIO), relative positions
    ``x^_ij = X_j - X_i`` ``rel_delay_s`` old plus AR(1) noise (per ordered pair and axis, standard
    deviation ``rel_noise_m``, correlation time ``rel_noise_tau_s``), a stand-in for the estimator;
-3. :meth:`FormationController.command_batch` for the whole swarm;
+3. :meth:`FormationController.command` for every drone;
 4. the vehicles, inputs held over the tick and integrated exactly:
 
    * ``"di"`` -- the paper's double integrator driven by ``u = a_ff + Kv (v_sp - v_meas)``
@@ -123,7 +123,6 @@ def fly(
     metrics = FormationMetrics(ref.drone_in_slot, circle=formation.shape == "circle")
     result = LoopResult(metrics, pos, vel, 0)
     steps = math.ceil((ref.t_end_s + settings.settle_after_s) / dt)
-    idx = list(range(n))
     kick_tick = None if settings.kick_s is None else round(settings.kick_s / dt)
     for k in range(steps + 1):
         t = k * dt
@@ -140,20 +139,33 @@ def fly(
             (n, n, 3)
         )
         rel = rel_p[None, :, :] - rel_p[:, None, :] + noise
-        out = ctrl.command_batch(
-            idx, own_p + bias, own_v, sample, rel, weights, ref_rel=sample_rel, ref_own=sample_own
-        )
-        result.separation_ticks += int(out.separation_active.any())
-        result.geofence_ticks += int(out.geofence_active.any())
-        result.accel_limited_ticks += int(out.accel_limited.any())
+        outs = [
+            ctrl.command(
+                i,
+                own_p[i] + bias[i],
+                own_v[i],
+                sample,
+                rel[i],
+                weights,
+                ref_rel=sample_rel,
+                ref_own=sample_own,
+            )
+            for i in range(n)
+        ]
+        result.separation_ticks += int(any(o.separation_active for o in outs))
+        result.geofence_ticks += int(any(o.geofence_active for o in outs))
+        result.accel_limited_ticks += int(any(o.accel_limited for o in outs))
+        v_sp = np.array([o.vel_ned for o in outs])
+        a_ff = np.array([o.acc_ned for o in outs])
+        u_cmd = np.array([o.u_cmd_ned for o in outs])
         if settings.model == "di":
-            acc = out.u_cmd_ned  # = a_ff + Kv (v_sp - v_meas), v_meas carried to now
+            acc = u_cmd  # = a_ff + Kv (v_sp - v_meas), v_meas carried to now
             new_pos = pos + vel * dt + 0.5 * acc * dt**2
             new_vel = vel + acc * dt
         else:
             tau = settings.tau_s
-            acc = out.acc_ned + (out.vel_ned - vel) / tau  # peak over the tick: at its start
-            v_inf = out.vel_ned + tau * out.acc_ned
+            acc = a_ff + (v_sp - vel) / tau  # peak over the tick: at its start
+            v_inf = v_sp + tau * a_ff
             decay = math.exp(-dt / tau)
             new_pos = pos + v_inf * dt + (vel - v_inf) * tau * (1.0 - decay)
             new_vel = v_inf + (vel - v_inf) * decay

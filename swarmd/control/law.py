@@ -126,32 +126,6 @@ def observation_weights(
     return weights
 
 
-def _row_norm(v: FloatArray, axis: int, keepdims: bool = False) -> FloatArray:
-    """``np.linalg.norm(v, axis=axis, keepdims=keepdims)`` (the same sums), without its overhead."""
-    out: FloatArray = np.sqrt((v * v).sum(axis=axis, keepdims=keepdims))
-    return out
-
-
-def clip_norm(v: FloatArray, limit: float) -> tuple[FloatArray, BoolArray]:
-    """Scale each row of ``v`` (``(M, 3)``) down to norm ``<= limit``; returns the rows clipped."""
-    norm = _row_norm(v, axis=-1, keepdims=True)
-    over = norm > limit
-    scale = np.where(over, limit / np.maximum(norm, 1e-300), 1.0)
-    return v * scale, over[..., 0]
-
-
-def _feedback_scale(a_ff: FloatArray, du: FloatArray, limit: float) -> FloatArray:
-    """Largest ``s in [0, 1]`` per row with ``|a_ff + s du| <= limit`` (given ``|a_ff| <= limit``)."""
-    aa = (a_ff * a_ff).sum(axis=1)
-    ad = (a_ff * du).sum(axis=1)
-    dd = (du * du).sum(axis=1)
-    inside = (a_ff + du) ** 2
-    ok = inside.sum(axis=1) <= limit**2
-    disc = np.sqrt(np.maximum(ad**2 - dd * (aa - limit**2), 0.0))
-    root = (-ad + disc) / np.maximum(dd, 1e-300)
-    return np.where(ok, 1.0, np.clip(root, 0.0, 1.0))
-
-
 @dataclass(frozen=True, slots=True)
 class ControlOutput:
     """One drone's command: ``vel_ned`` + ``acc_ned`` feed-forward, fixed yaw; and diagnostics.
@@ -178,37 +152,6 @@ class ControlOutput:
         )
 
 
-@dataclass(frozen=True, slots=True)
-class ControlBatch:
-    """:class:`ControlOutput` for several drones at once (row ``m`` = ``indices[m]``)."""
-
-    indices: tuple[int, ...]
-    vel_ned: FloatArray
-    acc_ned: FloatArray
-    yaw_rad: float
-    u_ned: FloatArray
-    u_cmd_ned: FloatArray
-    accel_limited: BoolArray
-    speed_limited: BoolArray
-    separation_active: BoolArray
-    geofence_active: BoolArray
-    neighbours_used: NDArray[np.intp]
-
-    def row(self, m: int) -> ControlOutput:
-        return ControlOutput(
-            vel_ned=self.vel_ned[m].copy(),
-            acc_ned=self.acc_ned[m].copy(),
-            yaw_rad=self.yaw_rad,
-            u_ned=self.u_ned[m].copy(),
-            u_cmd_ned=self.u_cmd_ned[m].copy(),
-            accel_limited=bool(self.accel_limited[m]),
-            speed_limited=bool(self.speed_limited[m]),
-            separation_active=bool(self.separation_active[m]),
-            geofence_active=bool(self.geofence_active[m]),
-            neighbours_used=int(self.neighbours_used[m]),
-        )
-
-
 class FormationController:
     """The law of the module docstring with its safety shaping; stateless and deterministic."""
 
@@ -216,13 +159,10 @@ class FormationController:
         self.control = control
         self.safety = safety
         self.yaw_rad = math.radians(control.yaw_deg)
-        self._fence_lo = np.asarray(safety.geofence.min_ned, dtype=np.float64)
-        self._fence_hi = np.asarray(safety.geofence.max_ned, dtype=np.float64)
+        self._fence_lo = tuple(float(x) for x in safety.geofence.min_ned)
+        self._fence_hi = tuple(float(x) for x in safety.geofence.max_ned)
         self._brake = control.brake_fraction * safety.max_accel_mps2
         self._k_lim = 1.0 / control.vehicle_tau_s
-        # The same constants as Python floats for :meth:`command` (one drone, float arithmetic).
-        self._fence_lo_f = tuple(float(x) for x in safety.geofence.min_ned)
-        self._fence_hi_f = tuple(float(x) for x in safety.geofence.max_ned)
         self._tau_sq = control.vehicle_tau_s**2
         self._brake_tau = self._brake * control.vehicle_tau_s
         self._accel_sq = safety.max_accel_mps2**2
@@ -249,129 +189,11 @@ class FormationController:
         of the own VIO sample, to carry those measurements to now along the plan (default: no
         propagation).
 
-        Computed on Python floats (:meth:`_command_one`, the daemon's per-tick path);
-        :meth:`command_batch` is the array form of the same steps, and
-        ``tests/test_hot_path_equivalence.py`` holds the two together.
-        """
-        return self._command_one(
-            i, pos_ned, vel_ned, ref, rel_pos_ned, weights, stale, ref_rel, ref_own
-        )
-
-    def command_batch(
-        self,
-        indices: Sequence[int],
-        pos_ned: ArrayLike,
-        vel_ned: ArrayLike,
-        ref: ReferenceSample,
-        rel_pos_ned: ArrayLike,
-        weights: ArrayLike,
-        *,
-        stale: ArrayLike | None = None,
-        ref_rel: ReferenceSample | None = None,
-        ref_own: ReferenceSample | None = None,
-    ) -> ControlBatch:
-        """:meth:`command` for drones ``indices`` at once: ``pos``/``vel`` ``(M, 3)``,
-        ``rel_pos_ned`` ``(M, N, 3)`` (row ``m`` is drone ``indices[m]``'s estimates), ``stale``
-        ``(M, N)``. The simulator flies the whole swarm through this in one call per tick.
-        """
-        c, s = self.control, self.safety
-        idx = np.asarray(indices, dtype=np.intp)
-        pos = np.asarray(pos_ned, dtype=np.float64)
-        vel = np.asarray(vel_ned, dtype=np.float64)
-        rel = np.asarray(rel_pos_ned, dtype=np.float64)
-        w_all = np.asarray(weights, dtype=np.float64)
-        n = ref.pos_ned.shape[0]
-        m = len(idx)
-        if pos.shape != (m, 3) or vel.shape != (m, 3) or rel.shape != (m, n, 3):
-            raise ControlError(
-                f"shapes: pos {pos.shape}, vel {vel.shape}, rel {rel.shape} for {m} of {n} drones"
-            )
-        if w_all.shape != (n, n) or not np.isfinite(w_all).all():
-            raise ControlError(f"weights must be a finite ({n}, {n}) matrix, got {w_all.shape}")
-        if m and (idx.min() < 0 or idx.max() >= n):
-            raise ControlError(f"drone indices {indices} outside 0..{n - 1}")
-        if not (np.isfinite(pos).all() and np.isfinite(vel).all()):
-            raise ControlError("own position or velocity is not finite")
-        # Measurements are as old as ``ref_own``/``ref_rel``; carry them to now along the plan:
-        # X_i + r*_i(now) - r*_i(then), v_i + v*_i(now) - v*_i(then),
-        # x^_ij + d*_ij(now) - d*_ij(then) with d*_ij = r*_j - r*_i.
-        ref_pos, ref_vel, ref_acc = ref.pos_ned[idx], ref.vel_ned[idx], ref.acc_ned[idx]
-        if ref_own is not None:
-            pos = pos + (ref_pos - ref_own.pos_ned[idx])
-            vel = vel + (ref_vel - ref_own.vel_ned[idx])
-        desired = ref.pos_ned[None, :, :] - ref_pos[:, None, :]
-        if ref_rel is not None:
-            then = ref_rel.pos_ned[None, :, :] - ref_rel.pos_ned[idx][:, None, :]
-            rel = rel + (desired - then)
-
-        # -- the paper's law --
-        e_p = ref_pos - pos
-        e_v = ref_vel - vel
-        known: BoolArray = np.asarray(np.isfinite(rel).all(axis=2), dtype=np.bool_)
-        use = known.copy()
-        if stale is not None:
-            use &= ~np.asarray(stale, dtype=bool).reshape(m, n)
-        w = np.where(use, w_all[idx], 0.0)
-        diff = np.where(use[..., None], rel - desired, 0.0)
-        consensus = (w[..., None] * diff).sum(axis=1)
-        u = ref_acc + c.kp * e_p + c.kv * e_v + c.kf * consensus
-
-        a_ff, _ = clip_norm(ref_acc.copy(), s.max_accel_mps2)
-        v_sp = vel + (u - a_ff) / c.kv
-
-        # -- 1. separation keeping --
-        sep = self._separate(idx, rel, known, ref, vel, v_sp, desired)
-
-        # -- 2. speed limit --
-        v_sp, spd_lim = clip_norm(v_sp, s.max_speed_mps)
-
-        # -- 3. acceleration limit on what the vehicle will fly: a_ff + k (v_sp - v), k = 1/tau --
-        k_lim = self._k_lim
-        scale = _feedback_scale(a_ff, k_lim * (v_sp - vel), s.max_accel_mps2)
-        acc_lim = scale < 1.0
-        v_sp = vel + scale[:, None] * (v_sp - vel)
-
-        # -- 4. geofence --
-        fence = self._geofence(pos, vel, v_sp, a_ff)
-        # Several walls at once may add up: clip again (scaling keeps every outward part in check).
-        v_fenced, _ = clip_norm(v_sp, s.max_speed_mps)
-        v_sp = np.where(fence[:, None], v_fenced, v_sp)
-        a_ff, _ = clip_norm(a_ff, s.max_accel_mps2)
-
-        u_cmd = a_ff + k_lim * (v_sp - vel)
-        return ControlBatch(
-            indices=tuple(int(k) for k in idx),
-            vel_ned=v_sp,
-            acc_ned=a_ff,
-            yaw_rad=self.yaw_rad,
-            u_ned=u,
-            u_cmd_ned=u_cmd,
-            accel_limited=acc_lim,
-            speed_limited=spd_lim,
-            separation_active=sep,
-            geofence_active=fence,
-            neighbours_used=np.count_nonzero(w > 0.0, axis=1).astype(np.intp),
-        )
-
-    def _command_one(
-        self,
-        i: int,
-        pos_ned: ArrayLike,
-        vel_ned: ArrayLike,
-        ref: ReferenceSample,
-        rel_pos_ned: ArrayLike,
-        weights: ArrayLike,
-        stale: Sequence[bool] | None,
-        ref_rel: ReferenceSample | None,
-        ref_own: ReferenceSample | None,
-    ) -> ControlOutput:
-        """:meth:`command_batch` for the one drone ``i``, step by step on Python floats.
-
-        The same formulas, clamps and order of limiting as the array form (the module docstring;
-        :meth:`command_batch`, :meth:`_separate`, :meth:`_geofence`), written per component: on
-        3-vectors of a few drones numpy's per-call overhead is most of the cost. Per neighbour
-        ``j`` the loop carries ``x^_ij`` to now, adds it to the formation term, and keeps what
-        separation needs; separation, speed, acceleration and geofence then act on ``v_sp``.
+        Computed per component on Python floats: on 3-vectors of a few drones numpy's per-call
+        overhead would be most of the cost (``tests/test_hot_path_equivalence.py`` holds the
+        steps to their array formulation). Per neighbour ``j`` the loop carries ``x^_ij`` to now,
+        adds it to the formation term and keeps what separation needs; separation, speed,
+        acceleration and geofence then act on ``v_sp`` in that order.
         """
         c, s = self.control, self.safety
         n = ref.pos_ned.shape[0]
@@ -381,13 +203,12 @@ class FormationController:
         w_all = np.asarray(weights, dtype=np.float64)
         if pos_a.size != 3 or vel_a.size != 3 or rel_a.shape != (n, 3):
             raise ControlError(
-                f"shapes: pos {(1, *pos_a.shape)}, vel {(1, *vel_a.shape)}, "
-                f"rel {(1, *rel_a.shape)} for 1 of {n} drones"
+                f"shapes: pos {pos_a.shape}, vel {vel_a.shape}, rel {rel_a.shape} for {n} drones"
             )
         if w_all.shape != (n, n) or not np.isfinite(w_all).all():
             raise ControlError(f"weights must be a finite ({n}, {n}) matrix, got {w_all.shape}")
         if not 0 <= i < n:
-            raise ControlError(f"drone indices {[i]} outside 0..{n - 1}")
+            raise ControlError(f"drone index {i} outside 0..{n - 1}")
         px, py, pz = pos_a.reshape(3).tolist()
         vx, vy, vz = vel_a.reshape(3).tolist()
         if not all(map(math.isfinite, (px, py, pz, vx, vy, vz))):
@@ -450,7 +271,14 @@ class FormationController:
         kv = c.kv
         sx, sy, sz = vx + (ux - ax) / kv, vy + (uy - ay) / kv, vz + (uz - az) / kv
 
-        # -- 1. separation keeping (see _separate) --
+        # -- 1. separation keeping --
+        # Each drone owns half the gap g to a neighbour and must stop within it despite its
+        # velocity loop's lag tau: v tau + v^2 / (2 a_b) <= g gives the approach-speed cap.
+        # Approach speed = deviation from the own reference along the estimated direction t
+        # plus the planned closing rate. Where the estimate agrees with the reference geometry
+        # the planned rate is taken along the reference chord n (exact: 0 on a rigid formation,
+        # where the noisy estimated direction would invent closing); where they disagree (the
+        # drones are not where the plan has them), along t; blended in between.
         d_min = s.min_separation_m
         a_b = self._brake
         tau, tau_sq = c.vehicle_tau_s, self._tau_sq
@@ -504,7 +332,8 @@ class FormationController:
             k = v_lim / max(norm, 1e-300)
             sx, sy, sz = sx * k, sy * k, sz * k
 
-        # -- 3. acceleration limit (see _feedback_scale): |a_ff + scale k (v_sp - v)| <= a_max --
+        # -- 3. acceleration limit on what the vehicle will fly, a_ff + k (v_sp - v), k = 1/tau:
+        # the largest scale in [0, 1] with |a_ff + scale k (v_sp - v)| <= a_max --
         k_lim = self._k_lim
         gx, gy, gz = k_lim * (sx - vx), k_lim * (sy - vy), k_lim * (sz - vz)
         scale = 1.0
@@ -517,10 +346,10 @@ class FormationController:
             scale = min(max((-ad + disc) / max(dd, 1e-300), 0.0), 1.0)
         sx, sy, sz = vx + scale * (sx - vx), vy + scale * (sy - vy), vz + scale * (sz - vz)
 
-        # -- 4. geofence (see _geofence) --
+        # -- 4. geofence; several walls at once may add up: clip the speed again --
         v_sp = [sx, sy, sz]
         a_ff = [ax, ay, az]
-        fence = self._geofence_one((px, py, pz), (vx, vy, vz), v_sp, a_ff)
+        fence = self._geofence((px, py, pz), (vx, vy, vz), v_sp, a_ff)
         sx, sy, sz = v_sp
         ax, ay, az = a_ff
         if fence:
@@ -548,17 +377,21 @@ class FormationController:
             neighbours_used=used,
         )
 
-    def _geofence_one(
+    def _geofence(
         self,
         pos: tuple[float, float, float],
         vel: tuple[float, float, float],
         v_sp: list[float],
         a_ff: list[float],
     ) -> bool:
-        """:meth:`_geofence` for one drone on floats: shapes ``v_sp``/``a_ff`` in place."""
+        """Shape ``v_sp``/``a_ff`` (lists, modified in place) so that the drone is not commanded
+        out of the box; returns whether any wall bound. Per axis and wall: the outward setpoint
+        is capped on the braking curve ``sqrt(2 a_b (dist - margin))`` (outside the box: a return
+        speed ``k_ret dist``, at most ``v_max``), outward feed-forward is dropped near the wall,
+        and a drone already too fast outward is braked at ``a_b``."""
         margin = self.safety.geofence_margin_m
         a_b = self._brake
-        lo, hi = self._fence_lo_f, self._fence_hi_f
+        lo, hi = self._fence_lo, self._fence_hi
         sx, sy, sz = v_sp
         vx, vy, vz = vel
         speed = max(math.sqrt(sx * sx + sy * sy + sz * sz), math.sqrt(vx * vx + vy * vy + vz * vz))
@@ -586,100 +419,4 @@ class FormationController:
                     a_out = min(a_out, -a_b)
                 v_sp[k] = sign * min(v_out, cap)
                 a_ff[k] = sign * a_out
-        return touched
-
-    def _separate(
-        self,
-        idx: NDArray[np.intp],
-        rel: FloatArray,
-        known: BoolArray,
-        ref: ReferenceSample,
-        vel: FloatArray,
-        v_sp: FloatArray,
-        chord: FloatArray | None = None,
-    ) -> BoolArray:
-        """Apply separation keeping to ``v_sp`` in place; returns which rows it touched.
-
-        ``chord``: the reference offsets ``r*_j - r*_i`` ``(M, N, 3)`` when the caller has them.
-        """
-        d_min = self.safety.min_separation_m
-        a_b = self._brake
-        m = len(idx)
-        dist = np.where(known, _row_norm(np.where(known[..., None], rel, 0.0), axis=2), np.inf)
-        dist[np.arange(m), idx] = np.inf
-        close = np.isfinite(dist)
-        toward = (
-            np.where(close[..., None], rel, 0.0)
-            / np.maximum(np.where(close, dist, 1.0), 1e-12)[..., None]
-        )
-        # Each drone owns half the gap g and must stop within it despite its velocity loop's lag
-        # tau: v tau + v^2 / (2 a_b) <= g.
-        tau = self.control.vehicle_tau_s
-        half_gap = 0.5 * np.clip(dist - d_min, 0.0, None)
-        cap = a_b * (np.sqrt(tau**2 + 2.0 * half_gap / a_b) - tau)
-        # Approach speed = deviation from the own reference along the estimated direction plus the
-        # planned closing rate. Where the estimate agrees with the reference geometry the planned
-        # rate is taken along the reference chord (exact: 0 on a rigid formation, where the noisy
-        # estimated direction would invent closing); where they disagree (the drones are not
-        # where the plan has them), along the estimated direction; blended in between.
-        if chord is None:
-            chord = ref.pos_ned[None, :, :] - ref.pos_ned[idx][:, None, :]
-        n_ref = chord / np.maximum(_row_norm(chord, axis=2), 1e-9)[..., None]
-        ref_vel = ref.vel_ned[idx]
-        d_vel_ref = ref_vel[:, None, :] - ref.vel_ned[None, :, :]  # v*_i - v*_j
-        agree = np.clip((np.einsum("mjk,mjk->mj", n_ref, toward) - 0.8) / 0.15, 0.0, 1.0)
-        planned = agree * np.einsum("mjk,mjk->mj", d_vel_ref, n_ref) + (1.0 - agree) * np.einsum(
-            "mjk,mjk->mj", d_vel_ref, toward
-        )
-        closing = np.einsum("mk,mjk->mj", v_sp - ref_vel, toward) + planned
-        approach = np.einsum("mk,mjk->mj", vel - ref_vel, toward) + planned
-        touched = close & ((closing > cap) | (approach > cap) | (dist < d_min))
-        for mi, j in zip(*np.nonzero(touched), strict=True):
-            d = float(dist[mi, j])
-            n_ij = toward[mi, j]
-            if d < 1e-6:  # coincident estimate: push apart along the desired offset
-                off = ref.pos_ned[j] - ref.pos_ned[idx[mi]]
-                nrm = float(np.linalg.norm(off))
-                n_ij = off / nrm if nrm > 1e-9 else np.array([1.0 if j > idx[mi] else -1.0, 0, 0])
-            own_dev = float((v_sp[mi] - ref.vel_ned[idx[mi]]) @ n_ij)
-            excess = own_dev + float(planned[mi, j]) - float(cap[mi, j])
-            if excess > 0.0:
-                v_sp[mi] -= excess * n_ij
-            if approach[mi, j] > cap[mi, j]:  # already too fast: brake at a_b through the loop
-                excess = float((v_sp[mi] - vel[mi]) @ n_ij) + a_b * tau
-                if excess > 0.0:
-                    v_sp[mi] -= excess * n_ij
-            if d < d_min:
-                v_sp[mi] -= self.control.separation_gain * (d_min - d) * n_ij
-        return np.asarray(touched.any(axis=1), dtype=np.bool_)
-
-    def _geofence(
-        self, pos: FloatArray, vel: FloatArray, v_sp: FloatArray, a_ff: FloatArray
-    ) -> BoolArray:
-        """Shape ``v_sp``/``a_ff`` in place so that no drone is commanded out of the box."""
-        margin = self.safety.geofence_margin_m
-        a_b = self._brake
-        k_ret = self.control.geofence_return_gain
-        touched = np.zeros(len(pos), dtype=bool)
-        # Far from every wall for the fastest of setpoint and state: nothing below can bind.
-        speed = np.maximum(_row_norm(v_sp, axis=1), _row_norm(vel, axis=1))
-        wall = np.minimum(self._fence_hi - pos, pos - self._fence_lo).min(axis=1)
-        if (wall - margin > speed**2 / (2.0 * a_b) + 1e-9).all():
-            return touched
-        for sign, dist in ((1.0, self._fence_hi - pos), (-1.0, pos - self._fence_lo)):
-            # Per axis, outward = +sign; dist = distance to that wall (negative: outside the box).
-            v_out = sign * v_sp
-            a_out = sign * a_ff
-            v_meas = sign * vel
-            room = 2.0 * a_b * np.clip(dist - margin, 0.0, None)  # cap^2 of the braking curve
-            back = np.maximum(k_ret * dist, -self.safety.max_speed_mps)  # outside: come back in
-            cap = np.where(dist < 0.0, back, np.sqrt(room))
-            over = v_out > cap
-            braking = (dist >= 0.0) & (v_meas > 0.0) & (v_meas**2 >= room)
-            no_push = (dist - margin <= 0.0) | braking
-            a_out = np.where(no_push, np.minimum(a_out, 0.0), a_out)
-            a_out = np.where(braking, np.minimum(a_out, -a_b), a_out)
-            touched |= (over | braking | (no_push & (sign * a_ff > 0.0))).any(axis=1)
-            v_sp[:] = sign * np.minimum(v_out, cap)
-            a_ff[:] = sign * a_out
         return touched
