@@ -14,7 +14,6 @@ from swarmd.vision import (
     DronePose,
     MarkerDetection,
     RenderedCamera,
-    predicted_window,
     predicted_windows,
 )
 from swarmd.vision.pipeline import _merge
@@ -47,7 +46,7 @@ def test_tracks_in_windows_with_a_periodic_full_frame_pass() -> None:
 
 def test_prediction_hint_restricts_the_search() -> None:
     img = _image()
-    hint = predicted_window(TARGET.pos_ned, CAMERA, MOUNT, 0.0, Attitude(), 0.12)
+    (hint,) = predicted_windows(TARGET.pos_ned, CAMERA, MOUNT, 0.0, Attitude(), 0.12)
     assert hint is not None
     px, _ = CAMERA.project(MOUNT.frd_to_cam(TARGET.pos_ned, 0.0).reshape(1, 3))
     assert math.dist(hint[:2], px[0]) < 1e-9
@@ -57,7 +56,7 @@ def test_prediction_hint_restricts_the_search() -> None:
     assert (p.full_passes, p.roi_passes) == (0, 1)
     elsewhere = DetectionPipeline(CAMERA, 0.1, full_frame_every=100)
     assert _ours(elsewhere.process(img, [(700.0, 100.0, hint[2])])) == []
-    behind = predicted_window(-TARGET.pos_ned * 3, CAMERA, MOUNT, 0.0, Attitude(), 0.12)
+    (behind,) = predicted_windows(-TARGET.pos_ned * 3, CAMERA, MOUNT, 0.0, Attitude(), 0.12)
     assert behind is None
 
 
@@ -68,7 +67,7 @@ def test_windows_of_many_drones_at_once_match_one_at_a_time() -> None:
     rows[3] = -TARGET.pos_ned * 3  # behind the camera
     servo, att = 0.7, Attitude(0.1, -0.2, 0.4)
     batch = predicted_windows(rows, CAMERA, MOUNT, servo, att, 0.12)
-    one_by_one = [predicted_window(r, CAMERA, MOUNT, servo, att, 0.12) for r in rows]
+    one_by_one = [predicted_windows(r, CAMERA, MOUNT, servo, att, 0.12)[0] for r in rows]
     assert batch[3] is None
     assert 5 < sum(w is not None for w in batch) < 35  # some drones in view, some outside
     for b, o in zip(batch, one_by_one, strict=True):

@@ -32,7 +32,7 @@ from swarmd.vision.chain import Attitude, CameraMount
 from swarmd.vision.detect import MarkerDetector
 from swarmd.vision.geometric import GeometricCamera
 from swarmd.vision.measure import DetectionBuilder
-from swarmd.vision.pipeline import DetectionPipeline, predicted_window
+from swarmd.vision.pipeline import DetectionPipeline, predicted_windows
 from swarmd.vision.render import RenderedCamera
 from swarmd.vision.scene import CameraPose, DronePose
 
@@ -188,7 +188,7 @@ def _accuracy(s: _Setup, rng: np.random.Generator, scenes: int) -> dict[str, obj
             )
         # ROI pass around a prediction 0.1 m (1 sigma per axis) off the truth
         predicted = truth + rng.normal(0.0, 0.1, 3)
-        hint = predicted_window(predicted, s.camera, s.mount, 0.0, Attitude(), RADIUS_M)
+        (hint,) = predicted_windows(predicted, s.camera, s.mount, 0.0, Attitude(), RADIUS_M)
         pipeline = DetectionPipeline(s.camera, MARKER_M, full_frame_every=1_000_000)
         roi = pipeline.process(img, [hint] if hint else [])
         rows["rendered_roi"].append(_error(s.builder.build(0.0, roi, 0.0, Attitude()), truth, dist))

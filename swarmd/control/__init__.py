@@ -1,4 +1,4 @@
-"""Formation reference trajectories and the consensus formation control law. Pure numpy."""
+"""Formation reference trajectories and the consensus formation control law. Pure: no I/O."""
 
 # swarmd.control.config imports swarmd.config.base, whose package imports the schema, which
 # imports swarmd.control.config: load the config package first so either import order works.

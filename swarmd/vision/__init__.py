@@ -33,7 +33,6 @@ if TYPE_CHECKING:
     from swarmd.vision.measure import CentreEstimate as CentreEstimate
     from swarmd.vision.measure import DetectionBuilder as DetectionBuilder
     from swarmd.vision.pipeline import DetectionPipeline as DetectionPipeline
-    from swarmd.vision.pipeline import predicted_window as predicted_window
     from swarmd.vision.pipeline import predicted_windows as predicted_windows
     from swarmd.vision.render import RenderedCamera as RenderedCamera
     from swarmd.vision.scene import CameraPose as CameraPose
@@ -64,7 +63,6 @@ _EXPORTS = {
     "CentreEstimate": "swarmd.vision.measure",
     "DetectionBuilder": "swarmd.vision.measure",
     "DetectionPipeline": "swarmd.vision.pipeline",
-    "predicted_window": "swarmd.vision.pipeline",
     "predicted_windows": "swarmd.vision.pipeline",
     "RenderedCamera": "swarmd.vision.render",
     "CameraPose": "swarmd.vision.scene",

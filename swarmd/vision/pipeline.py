@@ -146,17 +146,3 @@ def predicted_windows(
         (float(px[k, 0]), float(px[k, 1]), float(size[k])) if seen[k] else None
         for k in range(p_cam.shape[0])
     ]
-
-
-def predicted_window(
-    rel_pos_ned: NDArray[np.float64],
-    camera: CameraModel,
-    mount: CameraMount,
-    servo_angle_rad: float,
-    attitude: Attitude,
-    body_radius_m: float,
-) -> tuple[float, float, float] | None:
-    """:func:`predicted_windows` of one drone at ``rel_pos_ned`` (3,)."""
-    return predicted_windows(rel_pos_ned, camera, mount, servo_angle_rad, attitude, body_radius_m)[
-        0
-    ]
