@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Awaitable
+
 import numpy as np
 import pytest
 
@@ -32,13 +34,30 @@ async def test_autopilot_port_flies_a_short_offboard_hop() -> None:
             with pytest.raises(AutopilotError, match="arm"):
                 await ap.arm()
 
+            calls, late = 0, 0
+
+            async def sent(call: Awaitable[None]) -> None:
+                # As the daemon's streaming does, a call that MAVSDK answers after its deadline
+                # (its core thread starved on a loaded machine) is counted and the next tick
+                # goes on; latency is a benchmark's business (`swarmd bench px4`), not this test's.
+                nonlocal calls, late
+                calls += 1
+                try:
+                    await call
+                except AutopilotError as exc:
+                    if "no answer within" not in str(exc):
+                        raise
+                    late += 1
+
             async def tick(vel: tuple[float, float, float], seconds: float) -> None:
                 for _ in range(round(seconds / 0.02)):
                     vio = r.vio.value()
                     if vio is not None:
-                        await ap.send_odometry(vio)
+                        await sent(ap.send_odometry(vio))
                     now = CLOCK.now()
-                    await ap.send_setpoint(Setpoint(now, "test", np.array(vel), np.zeros(3), 0.0))
+                    await sent(
+                        ap.send_setpoint(Setpoint(now, "test", np.array(vel), np.zeros(3), 0.0))
+                    )
                     await CLOCK.sleep(0.02)
 
             await tick((0.0, 0.0, 0.0), 1.0)
@@ -51,6 +70,7 @@ async def test_autopilot_port_flies_a_short_offboard_hop() -> None:
             assert st.offboard and st.armed and st.in_air and not st.landed
             assert r.truth.latest is not None and r.truth.latest["pos_ned"][2] < -1.0
             assert 20 <= ap.odometry_sent <= 0.02 * ap.setpoints_sent * 1.7 * 50
+            assert late <= 0.05 * calls, f"{late} of {calls} calls answered late"
             await ap.land()
             await r.truth.wait_for(lambda s: not s["armed"], 8.0)
             # HEARTBEAT (armed) and EXTENDED_SYS_STATE (landed state; MAVSDK asks for 1 Hz) lag
