@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import tomllib
+from collections.abc import Generator
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +17,21 @@ def pytest_sessionstart(session: pytest.Session) -> None:
     the daemon does before READY: a cold compile takes seconds, which must not fall inside a
     real-time test on a fresh clone."""
     prepare_kernels(100)  # > EXACT_MAX_N: the GAP heuristic's kernels too
+
+
+CALL_FAILED = pytest.StashKey[bool]()
+"""Set on a test item once its call phase has a report: whether the test body failed (fixtures
+read it in teardown, which a test's exception never reaches)."""
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(
+    item: pytest.Item, call: pytest.CallInfo[None]
+) -> Generator[None, pytest.TestReport, pytest.TestReport]:
+    report = yield
+    if report.when == "call":
+        item.stash[CALL_FAILED] = report.failed
+    return report
 
 
 REPO = Path(__file__).resolve().parent.parent

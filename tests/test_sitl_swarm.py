@@ -15,7 +15,7 @@ import pytest
 from swarmd.control.metrics import angle_errors_deg, min_pairwise_distance
 from swarmd.sitl.harness import SitlSwarm
 
-from .conftest import REPO
+from .conftest import CALL_FAILED, REPO
 
 pytestmark = pytest.mark.sitl
 CONFIG = REPO / "configs" / "sitl4.toml"
@@ -47,9 +47,18 @@ def _airborne(swarm: SitlSwarm) -> None:
 
 
 @pytest.fixture
-def swarm() -> Iterator[SitlSwarm]:
-    with SitlSwarm(CONFIG, n=4) as s:
+def swarm(request: pytest.FixtureRequest) -> Iterator[SitlSwarm]:
+    """The running swarm; after a failed test its run directory is kept and the daemons' last
+    log lines are printed (pytest shows them with the failure)."""
+    s = SitlSwarm(CONFIG, n=4).start()
+    try:
         yield s
+    finally:
+        failed = request.node.stash.get(CALL_FAILED, True)
+        if failed:
+            for p in s.daemons:
+                print(f"--- {p.log_path} (last 60 lines)\n{p.log_tail(60)}")
+        s.close(keep_logs=failed)
 
 
 def test_four_drones_take_off_fly_the_circle_and_land(swarm: SitlSwarm) -> None:
