@@ -78,6 +78,8 @@ def test_four_drones_take_off_fly_the_circle_and_land(swarm: SitlSwarm) -> None:
     swarm.cli("land", check=True)
     # landed, then disarmed by PX4 itself after COM_DISARM_LAND (2 s)
     swarm.wait_until(lambda s: all(x["landed"] and not x["armed"] for x in s), 25.0)
+    # the harness reads the watchdog pings as systemd does: none was refused in a minute of flight
+    assert not [p.name for p in swarm.daemons if "notify.send_failed" in p.log_path.read_text()]
 
 
 def test_stalled_daemon_killed_daemon_and_lost_vehicle_during_formation(swarm: SitlSwarm) -> None:

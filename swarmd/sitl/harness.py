@@ -40,12 +40,14 @@ import math
 import os
 import re
 import secrets
+import select
 import shutil
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -340,6 +342,7 @@ class SitlSwarm:
         self.config_path = self.run_dir / "swarm.toml"
         self.service_config_path = self.config_path
         self._notify: list[socket.socket] = []
+        self._drainer: threading.Thread | None = None
         self._truth_sock: socket.socket | None = None
         self._closed = False
         self._stopped: set[str] = set()  # processes killed on purpose (failsafe tests)
@@ -411,6 +414,9 @@ class SitlSwarm:
         self._wait(deadline, "sensor service", self._service_ready)
         ready = [False] * len(self.daemons)
         self._wait(deadline, "daemons", lambda: self._daemons_ready(ready))
+        if self._notify:
+            self._drainer = threading.Thread(target=self._drain_notify, name="sitl-notify")
+            self._drainer.start()
         log.info("sitl.harness.ready", run_dir=str(self.run_dir), pids=self.pids)
 
     def _write_configs(self) -> None:
@@ -526,6 +532,15 @@ class SitlSwarm:
                         ready[i] = True
         return all(ready)
 
+    def _drain_notify(self) -> None:
+        """Read the daemons' ``sd_notify`` datagrams (watchdog pings) as systemd would, until
+        :meth:`close`: an unread datagram socket is full after ~10 and the daemons' sends fail."""
+        while not self._closed:
+            readable, _, _ = select.select(self._notify, [], [], 0.2)
+            for sock in readable:
+                with contextlib.suppress(OSError):
+                    sock.recv(4096)
+
     def close(self, *, keep_logs: bool = False) -> None:
         """Stop every process by PID (daemons, service, vehicles); idempotent.
 
@@ -542,6 +557,8 @@ class SitlSwarm:
             for p in group:
                 if not p.wait(self.stop_timeout_s):
                     log.warning("sitl.harness.killed", name=p.name, pid=p.pid)
+        if self._drainer is not None:
+            self._drainer.join()
         for sock in self._notify:
             sock.close()
         if self._truth_sock is not None:
