@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
+import os
+import tty
 from collections.abc import AsyncIterator
 
 import pytest
 
 from swarmd.config.schema import ServoConfig, VisionConfig
-from swarmd.runtime.clock import MonotonicClock
+from swarmd.runtime.clock import MonotonicClock, VirtualClock
 from swarmd.servo import protocol2
 from swarmd.servo.bus import DynamixelBus
 from swarmd.servo.control_table import servo_model
@@ -22,7 +25,7 @@ from swarmd.servo.errors import (
     ServoStatusError,
     ServoTimeoutError,
 )
-from swarmd.servo.link import open_serial_link
+from swarmd.servo.link import SimulatedLink, open_serial_link
 from swarmd.servo.packets import StatusPacket
 from swarmd.servo.simulated import PtyServoPort, SimulatedServo, codec_for
 
@@ -200,8 +203,6 @@ async def test_open_servo_checks_the_range_against_the_model() -> None:
     clock = MonotonicClock()
     cfg = VisionConfig(servo_protocol=1, servo_port="/dev/null")
     sim = SimulatedServo(servo_model("ax", 1))
-    from swarmd.servo.link import SimulatedLink
-
     servo = await open_servo(ServoConfig(model="ax"), cfg, clock, link=SimulatedLink(sim, clock))
     assert servo.model.name == "ax/1.0"
     with pytest.raises(ServoProtocolError, match="exceeds"):
@@ -215,3 +216,128 @@ async def test_open_servo_checks_the_range_against_the_model() -> None:
         await open_servo(
             ServoConfig(model="ax"), VisionConfig(), clock, link=SimulatedLink(sim, clock)
         )
+
+
+class _CounterServoPty:
+    """A protocol-2.0 'servo' on the master side of a pty: the n-th instruction is answered with
+    the 4-byte value ``1000 * n``; the replies to the instructions in ``late`` come ``delay_s``
+    after the instruction (past the bus timeout), the others at once."""
+
+    def __init__(self, late: set[int], delay_s: float) -> None:
+        self.master_fd, self._slave_fd = os.openpty()
+        tty.setraw(self._slave_fd)
+        self.slave_path = os.ttyname(self._slave_fd)
+        self.late, self.delay_s, self.n = late, delay_s, 0
+        self._timers: list[asyncio.TimerHandle] = []
+        self._framer = protocol2.Protocol2().framer()
+        self._loop = asyncio.get_running_loop()
+        os.set_blocking(self.master_fd, False)
+        self._loop.add_reader(self.master_fd, self._on_readable)
+
+    def _on_readable(self) -> None:
+        with contextlib.suppress(OSError):
+            self._framer.feed(os.read(self.master_fd, 4096))
+        while self._framer.next_instruction() is not None:
+            self.n += 1
+            reply = protocol2.encode_status(
+                StatusPacket(3, 0, (1000 * self.n).to_bytes(4, "little"))
+            )
+            if self.n in self.late:
+                self._timers.append(
+                    self._loop.call_later(self.delay_s, os.write, self.master_fd, reply)
+                )
+            else:
+                os.write(self.master_fd, reply)
+
+    def close(self) -> None:
+        for timer in self._timers:
+            timer.cancel()
+        self._loop.remove_reader(self.master_fd)
+        for fd in (self.master_fd, self._slave_fd):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+
+async def test_a_late_reply_is_dropped_not_taken_by_the_next_read_over_a_pty() -> None:
+    """One reply 200 ms late (timeout 50 ms): every read returns the reply to its own instruction
+    (before the fix the bus stayed one reply behind for good: read k returned reply k-1)."""
+    clock = MonotonicClock()
+    servo = _CounterServoPty(late={1}, delay_s=0.2)
+    link = await open_serial_link(servo.slave_path, 1_000_000)
+    bus = DynamixelBus(link, protocol2.Protocol2(), clock, timeout_s=0.05, retries=2)
+    try:
+        for _ in range(4):
+            value = int.from_bytes((await bus.read(3, 132, 4)).params, "little")
+            # the latest: the old bus returned reply k-1 from the reader before the servo saw k
+            assert value == 1000 * servo.n
+            await clock.sleep(0.25)  # the late reply lands between the first two reads
+        assert servo.n == 5  # the first read was retried once
+        h = bus.health
+        assert (h.timeouts, h.ok, h.failed) == (1, 4, 0)
+        assert h.stale_bytes == len(protocol2.encode_status(StatusPacket(3, 0, bytes(4))))
+    finally:
+        await bus.close()
+        servo.close()
+
+
+async def test_input_pending_before_a_send_is_dropped_over_a_pty() -> None:
+    """Bytes that sit in the port before a transaction (an unsolicited, well-formed status of the
+    addressed servo) are dropped, not taken as the reply."""
+    clock = MonotonicClock()
+    servo = _CounterServoPty(late=set(), delay_s=0.0)
+    link = await open_serial_link(servo.slave_path, 1_000_000)
+    bus = DynamixelBus(link, protocol2.Protocol2(), clock, timeout_s=0.05, retries=0)
+    try:
+        assert (await bus.read(3, 132, 4)).params == (1000).to_bytes(4, "little")
+        stray = protocol2.encode_status(StatusPacket(3, 0, (7).to_bytes(4, "little")))
+        os.write(servo.master_fd, stray)
+        await clock.sleep(0.01)  # into the OS buffer or the stream reader
+        assert (await bus.read(3, 132, 4)).params == (2000).to_bytes(4, "little")
+        assert bus.health.stale_bytes == len(stray)
+    finally:
+        await bus.close()
+        servo.close()
+
+
+class _LateSimulatedLink(SimulatedLink):
+    """:class:`SimulatedLink` whose replies to the sends in ``late`` arrive ``delay_s`` later."""
+
+    def __init__(self, servo: SimulatedServo, clock: VirtualClock, late: set[int]) -> None:
+        super().__init__(servo, clock)
+        self._vclock, self.late, self.sends = clock, late, 0
+        self._pending: set[asyncio.Task[None]] = set()
+
+    async def send(self, data: bytes) -> None:
+        self.sends += 1
+        if self.sends not in self.late:
+            await super().send(data)
+            return
+        reply = self.servo.handle(data, self._vclock.now())
+
+        async def deliver() -> None:
+            await self._vclock.sleep(0.07)
+            self._rx += reply
+            self._ready.set()
+
+        task = asyncio.create_task(deliver())
+        self._pending.add(task)
+        task.add_done_callback(self._pending.discard)
+
+
+async def test_a_late_reply_on_the_simulated_link_does_not_shift_later_reads() -> None:
+    clock = VirtualClock()
+    sim = SimulatedServo(servo_model("x", 2), servo_id=3, max_speed_rad_s=20.0)
+    link = _LateSimulatedLink(sim, clock, late={3})  # the first read_state
+    bus = DynamixelBus(link, protocol2.Protocol2(), clock, timeout_s=0.05, retries=2)
+    servo = DynamixelServo(bus, 3, sim.model, ticks_ccw_from_above=True)
+    runner = asyncio.create_task(clock.run_until(10.0))
+    try:
+        await servo.set_torque(True)
+        for k in range(6):
+            goal = RAD(10.0 * k - 20.0)
+            await servo.set_goal_rad(goal)
+            await clock.sleep(0.5)  # the shaft settles; a late reply lands meanwhile
+            assert (await servo.read_state()).angle_rad == pytest.approx(goal, abs=0.01)
+        assert bus.health.timeouts == 1 and bus.health.stale_bytes > 0
+    finally:
+        runner.cancel()

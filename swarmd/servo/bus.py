@@ -44,6 +44,7 @@ class BusHealth:
     protocol_errors: int = 0  # wrong id / wrong parameter count
     status_errors: int = 0  # the servo flagged the instruction
     garbage_bytes: int = 0
+    stale_bytes: int = 0  # received outside a transaction (late replies), dropped before a send
     last_ok_t: float = float("-inf")  # clock time of the last valid reply
 
 
@@ -59,6 +60,16 @@ class DynamixelBus:
     over its received bytes without waiting (``receive_nowait() -> bytes``, the simulated one) is
     read at once after the send: a reply already complete is taken without arming the timeout,
     exactly what the timed wait would return; anything less goes on through the timed wait.
+
+    Protocol 2.0 matches a reply to its instruction only by servo id and parameter count, so a
+    reply that comes after its timeout would be taken by the next transaction, and every read
+    after it would return the one before. Right before each send the bus therefore drops all
+    pending input, in the framer and, if the link offers ``discard_input() -> int`` (both links
+    in :mod:`swarmd.servo.link` do), in the link (counted in ``stale_bytes``, logged), as the
+    Dynamixel SDK clears the port before each transmission. The discard and the write run
+    without an ``await`` between them. A reply that is still on the wire when the next
+    instruction goes out can still be taken for its answer: no protocol-2.0 field tells them
+    apart.
     """
 
     def __init__(
@@ -81,6 +92,7 @@ class DynamixelBus:
         self._framer: Framer = codec.framer()
         self._lock = asyncio.Lock()
         self._poll: Callable[[], bytes] | None = getattr(link, "receive_nowait", None)
+        self._discard: Callable[[], int] | None = getattr(link, "discard_input", None)
 
     async def transact(
         self, packet: InstructionPacket, *, n_params: int | None = None
@@ -95,6 +107,9 @@ class DynamixelBus:
             for attempt in range(self.retries + 1):
                 h.tries += 1
                 self._framer.clear()
+                if self._discard is not None and (stale := self._discard()):
+                    h.stale_bytes += stale
+                    log.info("servo_stale_input_dropped", servo=packet.id, n_bytes=stale)
                 try:
                     await self.link.send(wire)
                     status = self._received(packet.id)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import asyncio
-from typing import Protocol
+from typing import Any, Protocol
 
 import serial_asyncio
 
@@ -26,12 +26,22 @@ class SerialLink(Protocol):
     async def close(self) -> None: ...
 
 
+# A link may also offer ``discard_input() -> int``: drop every byte received and not yet handed
+# over by :meth:`SerialLink.receive`, and return how many. :class:`~swarmd.servo.bus.DynamixelBus`
+# calls it right before each send (the Dynamixel SDK clears the port before each transmission),
+# so a late reply to an earlier instruction is never matched to the next one: protocol 2.0 tells
+# replies apart only by servo id and parameter count.
+
+
 class StreamLink:
     """A :class:`SerialLink` over an asyncio stream pair (``serial_asyncio``)."""
 
     def __init__(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         self._reader = reader
         self._writer = writer
+        # the pyserial port under a serial_asyncio transport (None over another stream)
+        serial = writer.transport.get_extra_info("serial")
+        self._serial: Any = serial if hasattr(serial, "reset_input_buffer") else None
 
     async def send(self, data: bytes) -> None:
         self._writer.write(data)
@@ -42,6 +52,28 @@ class StreamLink:
         if not data:
             raise ConnectionError("servo serial port closed")
         return data
+
+    def discard_input(self) -> int:
+        """Drop what the stream reader holds and what the OS has received (``tcflush``).
+
+        Synchronous: called right before :meth:`send`, no byte can be handed to the reader in
+        between. The reader's buffer has no public accessor; ``StreamReader.read`` resumes a
+        transport paused for a full buffer, so emptying it here is safe.
+        """
+        n = 0
+        buf = getattr(self._reader, "_buffer", None)
+        if isinstance(buf, bytearray) and buf:
+            n = len(buf)
+            buf.clear()
+        if self._serial is not None:
+            try:
+                waiting = int(self._serial.in_waiting)
+                if waiting:
+                    n += waiting
+                    self._serial.reset_input_buffer()
+            except OSError:  # a lost port (serial.SerialException): the send reports it
+                pass
+        return n
 
     async def close(self) -> None:
         self._writer.close()
@@ -76,6 +108,13 @@ class SimulatedLink:
             self._ready.clear()
             await self._ready.wait()
         return self.receive_nowait()
+
+    def discard_input(self) -> int:
+        """Drop the received bytes not yet handed over (see :class:`SerialLink`)."""
+        n = len(self._rx)
+        if n:
+            self._rx.clear()
+        return n
 
     def receive_nowait(self) -> bytes:
         """What has been received so far (``b""`` if nothing), without waiting.
