@@ -43,10 +43,12 @@ from swarmd.uwb import (
 )
 from swarmd.uwb.nlink_codec import (
     LINKTRACK_OUTPUT,
+    SPEC_BY_CLASS,
     TOFSENSE_OUTPUT,
     checksum,
     int24_at,
     int24_bytes,
+    plausible_prefix,
 )
 
 VECTORS_PATH = Path(__file__).resolve().parents[2] / "shared" / "reference" / "nlink_vectors.json"
@@ -328,6 +330,35 @@ def test_round_trip_every_frame_type(cls: type[Any], data: st.DataObject) -> Non
     wire = encode_frame(frame)
     assert decode_frame(wire) == frame
     assert NLinkDecoder(FRAMES.keys()).feed(wire) == [frame]
+
+
+def _every_prefix_plausible(cls: type[Any], wire: bytes) -> None:
+    spec = SPEC_BY_CLASS[cls]
+    padded = b"\x55\x06\x00" + wire  # the candidate at an offset, behind other bytes
+    for avail in range(spec.len_need, len(wire)):
+        assert plausible_prefix(spec, wire, 0, avail, len(wire)), (cls.__name__, avail)
+        assert plausible_prefix(spec, padded, 3, avail, len(wire)), (cls.__name__, avail)
+
+
+@pytest.mark.parametrize("cls", list(FRAMES), ids=lambda c: c.__name__)
+@settings(max_examples=40, deadline=None)
+@given(data=st.data())
+def test_every_prefix_of_a_valid_frame_is_plausible(cls: type[Any], data: st.DataObject) -> None:
+    """The streaming decoder's early rejection only uses necessary conditions of a valid frame."""
+    _every_prefix_plausible(cls, encode_frame(data.draw(FRAMES[cls])))
+
+
+@pytest.mark.parametrize("vector", VECTORS["vectors"], ids=lambda v: v["name"])
+def test_every_prefix_of_the_reference_frames_is_plausible(vector: dict[str, Any]) -> None:
+    data, o = bytes.fromhex(vector["hex"]), 0
+    while o < len(data):  # Node_Frame4's vector holds four frames
+        spec = next(
+            s for s in SPEC_BY_CLASS.values() if (s.header, s.mark) == tuple(data[o : o + 2])
+        )
+        length = spec.length_of(data, o)
+        _every_prefix_plausible(spec.cls, data[o : o + length])
+        o += length
+    assert o == len(data)
 
 
 def test_every_frame_type_has_a_round_trip_strategy() -> None:

@@ -166,6 +166,75 @@ def test_implausible_prefix_is_not_waited_for() -> None:
         assert dec.buffered == 0
 
 
+# stray bytes that start a long Node_Frame4 (0x55 0x06, 4095 bytes), as a resync may meet them
+# inside user data: the reviewer's 5 bytes, and a full fixed part (4 tags, 5 V) with a tag header
+STRAY_NF4 = (
+    bytes.fromhex("5506ff0f01"),
+    bytes.fromhex("5506ff0f0100" + "00" * 12 + "8813" + "04"),
+    bytes.fromhex("5506ff0f0100" + "00" * 12 + "8813" + "04" + "010000640f"),
+)
+
+
+def test_stray_node_frame4_header_does_not_hold_back_the_frames_behind_it() -> None:
+    """Each Node_Frame3 read after the stray comes out at once (it waited for 4095 bytes)."""
+    for stray in STRAY_NF4:
+        dec = NLinkDecoder()
+        assert dec.feed(stray) == []
+        for _ in range(5):
+            assert dec.feed(SINGLE[NF3]) == [EXPECTED[NF3]], stray.hex()
+        assert dec.buffered == 0
+        assert dec.stats.drops[DropReason.BAD_STRUCTURE] == 1
+
+
+def test_node_frame4_tag_blocks_must_fill_the_declared_length() -> None:
+    """A Node_Frame4 prefix whose tag blocks cannot end at the declared length is not waited
+    for: tag count 0 with room left, blocks past the end, duplicate tags, ranges out of range."""
+    frame4 = SINGLE[6]  # 2 tags of 4 anchors
+    head = bytearray(frame4[:21])
+    cases = []
+    for count in (0, 1):  # 1 tag cannot hold the 42 bytes the two blocks take
+        h = bytearray(head)
+        h[20] = count
+        cases.append(bytes(h) + frame4[21:30])
+    dup = bytearray(frame4)
+    dup[42] = dup[21]  # second tag block with the first one's id
+    cases.append(bytes(dup[:48]))
+    far = bytearray(frame4)
+    far[29:32] = (3_000_000).to_bytes(3, "little")  # 3 km
+    cases.append(bytes(far[:40]))
+    for prefix in cases:
+        dec = NLinkDecoder()
+        assert dec.feed(prefix) == [], prefix.hex()
+        assert dec.buffered == 0, prefix.hex()
+    dec = NLinkDecoder()
+    assert dec.feed(frame4[:40]) == [] and dec.buffered == 40  # the real one is waited for
+    assert dec.feed(frame4[40:]) == [EXPECTED[6]]
+
+
+def test_frame_ends_and_skipping_a_stalled_candidate() -> None:
+    """``frame_ends`` gives each frame's stream end; ``skip_pending`` gives up a candidate that
+    stays plausible (one 4079-byte data block) and returns the frames held behind it."""
+    fake = bytes.fromhex("5502ff0f000000000000010001ef0f")
+    dec = NLinkDecoder()
+    assert dec.feed(SINGLE[NF5] + fake[:3]) == [EXPECTED[NF5]]
+    assert dec.frame_ends == [len(SINGLE[NF5])]
+    assert dec.pending_length == 0  # length not known yet
+    stream = len(SINGLE[NF5]) + len(fake)
+    assert dec.feed(fake[3:] + SINGLE[NF3]) == [] and dec.frame_ends == []
+    assert dec.pending_length == 4095
+    assert dec.feed(SINGLE[NF2][:10]) == []
+    assert dec.skip_pending() == [EXPECTED[NF3]]
+    assert dec.frame_ends == [stream + len(SINGLE[NF3])]
+    assert dec.stats.drops[DropReason.STALLED] == 1
+    assert dec.buffered == 10 and dec.pending_length == len(SINGLE[NF2])
+    assert dec.feed(SINGLE[NF2][10:]) == [EXPECTED[NF2]]
+    total = stream + len(SINGLE[NF3]) + len(SINGLE[NF2])
+    assert dec.frame_ends == [total]
+    assert dec.stats.bytes_in == total
+    assert dec.stats.bytes_discarded == len(fake)
+    assert dec.skip_pending() == [] and dec.stats.drops[DropReason.STALLED] == 1
+
+
 def test_max_frame_bytes_caps_data_frames() -> None:
     specs = {s.name: s for s in frame_specs(1024)}
     assert specs["LinkTrack_Node_Frame0"].max_len == 1024

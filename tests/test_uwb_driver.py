@@ -14,6 +14,7 @@ import swarmd.config  # noqa: F401  (imports the config schema before the uwb se
 from swarmd.runtime.clock import MonotonicClock, VirtualClock
 from swarmd.uwb import (
     DataNode,
+    DropReason,
     LinkTrackNodeFrame0,
     LinkTrackNodeFrame3,
     LinkTrackRole,
@@ -232,3 +233,56 @@ async def test_queue_keeps_the_newest_frames(module: PtyModule) -> None:
         it = driver.frames()
         kept = [(await anext(it)).frame.local_time for _ in range(4)]
         assert kept == [6, 7, 8, 9]
+
+
+# a plausible Node_Frame0 start claiming 4095 bytes (one 4079-byte data block): no check can tell
+# it from a real long frame until its length has arrived, 1.6 s of Node_Frame3 at 50 Hz
+STRAY_NF0 = bytes.fromhex("5502ff0f000000000000010001ef0f")
+
+
+async def test_a_stalled_candidate_is_given_up_and_frames_keep_their_arrival_time(
+    module: PtyModule,
+) -> None:
+    """Node_Frame3 at 50 Hz behind a stray header: the candidate is given up after its line
+    time at 921600 baud (44 ms) plus the slack, and every frame carries the time it was read,
+    not the time it was released (before: none came out for 1.6 s, then a burst stamped fresh)."""
+    clock = MonotonicClock()
+    got: list[tuple[float, ReceivedFrame]] = []  # (time delivered, frame)
+    driver = LinkTrackDriver(
+        config(module.port), clock, on_frame=lambda rx: got.append((clock.now(), rx))
+    )
+    written: list[float] = []
+    async with running(driver):
+        await until(lambda: driver.connected)
+        module.write(STRAY_NF0)
+        for k in range(15):
+            written.append(clock.now())
+            module.write(encode_frame(nf3(k)))
+            await clock.sleep(0.02)
+        await until(lambda: len(got) == 15)
+        assert [rx.frame for _, rx in got] == [nf3(k) for k in range(15)]
+        for (delivered, rx), w in zip(got, written, strict=True):
+            assert w <= rx.t < w + 0.1  # read right after it was written
+            assert rx.t <= delivered
+        # held back at most the line time of 4095 bytes plus the slack (and a loaded machine)
+        assert max(delivered - w for (delivered, _), w in zip(got, written, strict=True)) < 0.5
+        assert max(delivered - rx.t for delivered, rx in got) > 0.04  # some were held back
+        assert driver.health().decoder.drops[DropReason.STALLED] == 1
+
+
+async def test_a_long_frame_at_line_rate_is_not_given_up(module: PtyModule) -> None:
+    """A real 4 KB Node_Frame0 arriving in pieces within its line time is waited for."""
+    got: list[ReceivedFrame] = []
+    clock = MonotonicClock()
+    driver = LinkTrackDriver(config(module.port), clock, on_frame=got.append)
+    big = LinkTrackNodeFrame0(NODE, 1, (DataNode(NODE, 2, bytes(range(256)) * 15),))
+    wire = encode_frame(big)
+    async with running(driver):
+        await until(lambda: driver.connected)
+        for o in range(0, len(wire), 512):
+            module.write(wire[o : o + 512])
+            await clock.sleep(0.004)  # 512 bytes take 5.6 ms at 921600 baud
+        module.write(encode_frame(nf3(1)))
+        await until(lambda: len(got) == 2)
+        assert [rx.frame for rx in got] == [big, nf3(1)]
+        assert driver.health().decoder.drops[DropReason.STALLED] == 0

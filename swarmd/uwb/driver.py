@@ -7,9 +7,15 @@
     driver.health()                                                 # LinkHealth figures
 
 The read loop feeds every chunk to an :class:`~swarmd.uwb.nlink_decoder.NLinkDecoder` and stamps
-the frames with the daemon clock at reception. When the port fails (USB unplug: the read raises,
-or the port reaches end of file) the driver closes it and reopens it with a doubling delay capped
-at ``reconnect_max_s``; the delays are slept on the injected :class:`~swarmd.runtime.clock.Clock`.
+each frame with the daemon-clock time of the read that brought its last byte (a frame held back
+behind a candidate that later failed keeps its own time, never the time of its release). A
+candidate whose declared rest has not come within its line time at ``baud`` (plus
+:data:`HOLD_SLACK_S`) is given up, so a stray header (say inside user data, after a resync)
+delays the frames behind it by about that, not by the seconds a 4 KB length takes to fill.
+
+When the port fails (USB unplug: the read raises, or the port reaches end of file) the driver
+closes it and reopens it with a doubling delay capped at ``reconnect_max_s``; the delays are
+slept on the injected :class:`~swarmd.runtime.clock.Clock`.
 """
 
 from __future__ import annotations
@@ -32,6 +38,10 @@ if TYPE_CHECKING:
     from swarmd.uwb.config import UwbConfig
 
 log = structlog.get_logger(__name__)
+
+#: Beyond the line time of a held candidate's declared length: serial-adapter latency and read
+#: jitter before it is given up, s.
+HOLD_SLACK_S = 0.05
 
 
 class ByteReader(Protocol):
@@ -121,6 +131,10 @@ class LinkTrackDriver:
         self._on_frame = on_frame
         self._opener = opener
         self._decoder = NLinkDecoder(frame_kinds, max_frame_bytes=config.max_frame_bytes)
+        # (stream offset just past a chunk, its read time) for the chunks the decoder holds
+        # bytes of, the last one included
+        self._arrivals: collections.deque[tuple[int, float]] = collections.deque()
+        self._byte_s = 10.0 / config.baud  # 8N1: ten bit times a byte
         self._queue: asyncio.Queue[ReceivedFrame] = asyncio.Queue(config.frame_queue_size)
         self._writer: ByteWriter | None = None
         self._stopping = asyncio.Event()
@@ -161,6 +175,7 @@ class LinkTrackDriver:
             delay = self._cfg.reconnect_initial_s
             self._connects += 1
             self._decoder.reset()
+            self._arrivals.clear()
             self._writer = writer
             log.info("uwb_connected", port=self._cfg.port, baud=self._cfg.baud)
             try:
@@ -214,15 +229,42 @@ class LinkTrackDriver:
     def _ingest(self, chunk: bytes) -> None:
         t = self._clock.now()
         self._bytes_rx += len(chunk)
-        frames = self._decoder.feed(chunk)
-        if not frames:
+        dec = self._decoder
+        arrivals = self._arrivals
+        frames = dec.feed(chunk)
+        arrivals.append((dec.stats.bytes_in, t))
+        if frames:
+            self._deliver(frames, dec.frame_ends)
+        if dec.pending_length:
+            self._give_up_overdue(t)
+        held = dec.buffered
+        if not held:
+            arrivals.clear()
             return
+        first = dec.stats.bytes_in - held  # stream offset of the first held byte
+        while arrivals[0][0] <= first:
+            arrivals.popleft()
+
+    def _arrival(self, end: int) -> float:
+        """Read time of the chunk that brought the stream byte just before offset ``end``."""
+        for past, t in self._arrivals:
+            if end <= past:
+                return t
+        return self._arrivals[-1][1]
+
+    def _deliver(self, frames: list[Any], ends: list[int]) -> None:
+        arrivals = self._arrivals
+        t = arrivals[-1][1]
+        if len(arrivals) > 1 and ends[0] <= arrivals[-2][0]:  # some came in earlier reads
+            stamps = [self._arrival(e) for e in ends]
+        else:
+            stamps = [t] * len(frames)
         self._frames_total += len(frames)
-        self._last_frame_t = t
+        self._last_frame_t = stamps[-1]
         self._rate.append((t, len(frames)))
         on_frame = self._on_frame
-        for frame in frames:
-            rx = ReceivedFrame(t, frame)
+        for ts, frame in zip(stamps, frames, strict=True):
+            rx = ReceivedFrame(ts, frame)
             if on_frame is not None:
                 on_frame(rx)
                 continue
@@ -230,6 +272,24 @@ class LinkTrackDriver:
                 self._queue.get_nowait()
                 self._queue_dropped += 1
             self._queue.put_nowait(rx)
+
+    def _give_up_overdue(self, t: float) -> None:
+        """Skip held candidates whose declared rest is overdue at the line rate."""
+        dec = self._decoder
+        while length := dec.pending_length:
+            t0 = self._arrival(dec.stats.bytes_in - dec.buffered + 1)
+            if t - t0 <= length * self._byte_s + HOLD_SLACK_S:
+                return
+            log.warning(
+                "uwb_candidate_stalled",
+                port=self._cfg.port,
+                declared_bytes=length,
+                held_bytes=dec.buffered,
+                waited_s=round(t - t0, 3),
+            )
+            frames = dec.skip_pending()
+            if frames:
+                self._deliver(frames, dec.frame_ends)
 
     async def frames(self) -> AsyncIterator[ReceivedFrame]:
         """Frames as they arrive (a bounded queue: the oldest are dropped if not consumed).

@@ -71,6 +71,7 @@ class DropReason(enum.Enum):
     BAD_STRUCTURE = "bad_structure"  # length disagrees with node count / node block sizes
     BAD_FIELD = "bad_field"  # unknown role, duplicate id, NaN, impossible value
     TRUNCATED = "truncated"  # fewer bytes than the frame needs (decode_frame only: a stream waits)
+    STALLED = "stalled"  # an incomplete candidate given up: its rest did not come in time
 
 
 class NLinkError(ValueError):
@@ -504,6 +505,7 @@ _DIS_HI_RAW: Final = math.floor(LIMITS.dis_max_m * 1000.0)
 
 
 _NROLES: Final = len(ROLES)
+_VOLT_HI_RAW: Final = math.floor(LIMITS.voltage_max_v * 1000.0)  # uint16 mV fields
 
 
 def _bad_range(role: int, dis_raw: int) -> NLinkDecodeError:
@@ -941,12 +943,51 @@ _ENCODERS: Final[dict[type[Any], Callable[[Any], bytes]]] = {
 def _data_blocks_plausible(
     b: Buffer, i: int, avail: int, length: int, fixed: int, wide: bool
 ) -> bool:
-    o, end, head = i + fixed, i + length - 1, 7 if wide else 4
-    while o + head <= i + avail and o < end:
+    """Node_Frame0/6 prefix: ``count`` blocks of ``head`` + 1..0xFFFF bytes fill the frame."""
+    o, end, stop, head = i + fixed, i + length - 1, i + avail, 7 if wide else 4
+    left = b[i + fixed - 1]  # blocks not yet walked
+    lo, hi = head + 1, head + 0xFFFF
+    if not lo * left <= end - o <= hi * left or left == 0:
+        return False
+    while left and o + head <= stop:
         n = b[o + head - 2] | b[o + head - 1] << 8
-        if b[o] >= _NROLES or n == 0 or o + head + n > end:
+        if b[o] >= _NROLES or n == 0:
             return False
         o += head + n
+        left -= 1
+        if not lo * left <= end - o <= hi * left:
+            return False
+    return True
+
+
+NODE_FRAME4_TAG_MAX: Final = 5 + 4 * 255  # id reserved[2] voltage count, then 4 bytes per anchor
+
+
+def _tag_blocks_plausible(b: Buffer, i: int, avail: int, length: int) -> bool:
+    """Node_Frame4 prefix: voltage, then ``tag_count`` tag blocks that fill the frame exactly,
+    each with known-range anchors without duplicates (what :func:`_dec_node4` checks)."""
+    if (b[i + 18] | b[i + 19] << 8) > _VOLT_HI_RAW:
+        return False
+    count = b[i + NODE_FRAME4_FIXED - 1]
+    o, end, stop = i + NODE_FRAME4_FIXED, i + length - 1, i + avail
+    if not 5 * count <= end - o <= NODE_FRAME4_TAG_MAX * count:
+        return False
+    tags: set[int] = set()
+    while count and o + 5 <= stop:
+        tid, n = b[o], b[o + 4]
+        count -= 1
+        nxt = o + 5 + 4 * n
+        if tid in tags or not 5 * count <= end - nxt <= NODE_FRAME4_TAG_MAX * count:
+            return False
+        tags.add(tid)
+        anchors: set[int] = set()
+        for a in range(o + 5, min(nxt, stop - 3), 4):
+            d = b[a + 1] | b[a + 2] << 8 | b[a + 3] << 16
+            d -= (d & 0x800000) << 1
+            if b[a] in anchors or not _DIS_LO_RAW <= d <= _DIS_HI_RAW:
+                return False
+            anchors.add(b[a])
+        o = nxt
     return True
 
 
@@ -954,8 +995,11 @@ def plausible_prefix(spec: FrameSpec, b: Buffer, i: int, avail: int, length: int
     """Can the ``avail`` bytes received so far of a ``length``-byte candidate start a real frame?
 
     Checked while the decoder waits for the rest of a candidate, so that a stray header (say
-    ``55 00``, an 896-byte Anchor_Frame0) does not hold back the frames behind it: roles of the
-    frame and of every complete block header must be known, and data blocks must fit the length.
+    ``55 00``, an 896-byte Anchor_Frame0, or ``55 06 ff 0f``, a 4095-byte Node_Frame4) does not
+    hold back the frames behind it: the bytes so far must pass every check of the type's decoder
+    that they allow (roles, block counts and sizes that can fill exactly the declared length,
+    Node_Frame4 voltage, anchor ranges and ids). Only necessary conditions: whatever
+    :func:`decode_frame` accepts passes at every prefix.
     """
     cls = spec.cls
     if cls is LinkTrackAnchorFrame0:
@@ -967,6 +1011,8 @@ def plausible_prefix(spec: FrameSpec, b: Buffer, i: int, avail: int, length: int
         return avail < 4 or b[i + 3] < _NROLES
     if cls is LinkTrackUserFrame1:
         return avail < 7 or b[i + 6] < _NROLES
+    if cls is TofSenseFrame0:  # byte 4 is not a role there
+        return True
     if avail >= 5 and b[i + 4] >= _NROLES:  # Node_Frame0..6: frame role
         return False
     if spec.node_size:
@@ -975,11 +1021,13 @@ def plausible_prefix(spec: FrameSpec, b: Buffer, i: int, avail: int, length: int
             if b[o] >= _NROLES:
                 return False
         return True
+    fixed = spec.fixed_part
+    if avail < fixed:
+        return True
     if cls is LinkTrackNodeFrame0 or cls is LinkTrackNodeFrame6:
-        fixed = spec.fixed_part
-        return avail < fixed or _data_blocks_plausible(
-            b, i, avail, length, fixed, cls is LinkTrackNodeFrame6
-        )
+        return _data_blocks_plausible(b, i, avail, length, fixed, cls is LinkTrackNodeFrame6)
+    if cls is LinkTrackNodeFrame4:
+        return _tag_blocks_plausible(b, i, avail, length)
     return True
 
 

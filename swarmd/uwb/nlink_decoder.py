@@ -16,6 +16,12 @@ frame is consumed whole, so header bytes inside its payload never start a false 
 
 Memory is bounded: after each :meth:`NLinkDecoder.feed` the decoder keeps at most one incomplete
 candidate, shorter than the largest accepted frame (``max_frame_bytes``).
+
+A candidate that stays plausible to the end holds back the frames behind it until its declared
+length has arrived (a data block's payload cannot be checked). :attr:`NLinkDecoder.frame_ends`
+tells where in the stream each returned frame ended, so the caller can stamp it with the arrival
+of its last byte rather than with the read that released it; a caller that knows the line rate
+gives up a candidate whose rest is overdue with :meth:`NLinkDecoder.skip_pending`.
 """
 
 from __future__ import annotations
@@ -96,17 +102,39 @@ class NLinkDecoder:
         )
         self.max_frame_bytes = max(s.max_len for s in specs)
         self._buf = bytearray()
+        self._pending = 0
         self.stats = DecoderStats(frames_by_type={s.name: 0 for s in specs})
+        #: stream offset (``stats.bytes_in`` counting) just past each frame of the last feed
+        self.frame_ends: list[int] = []
 
     @property
     def buffered(self) -> int:
         """Bytes held back waiting for the rest of a candidate frame."""
         return len(self._buf)
 
+    @property
+    def pending_length(self) -> int:
+        """Declared length of the held candidate (0: none held, or its length not known yet)."""
+        return self._pending if self._buf else 0
+
     def reset(self) -> None:
         """Forget any partial frame (after a reconnect the stream restarts anywhere)."""
         self.stats.bytes_discarded += len(self._buf)
         self._buf.clear()
+        self._pending = 0
+
+    def skip_pending(self) -> list[Any]:
+        """Give up the held candidate (counted as ``STALLED``) and decode what was held behind
+        its header byte; ``frame_ends`` then refers to those frames."""
+        if not self._buf:
+            self.frame_ends = []
+            return []
+        self.stats.drops[DropReason.STALLED] += 1
+        rest = bytes(self._buf[1:])
+        self.stats.bytes_discarded += 1
+        self.stats.bytes_in -= len(rest)  # fed again below, counted once
+        self._buf = bytearray()
+        return self.feed(rest)
 
     def feed(self, chunk: bytes | bytearray | memoryview) -> list[Any]:
         """Decode every complete frame that ``chunk`` completes; keep the tail for the next call."""
@@ -117,7 +145,10 @@ class NLinkDecoder:
         else:
             data = bytes(chunk)
         n = len(data)
+        base = self.stats.bytes_in - n  # stream offset of data[0]
         out: list[Any] = []
+        ends: list[int] = []
+        self._pending = 0
         drops = self.stats.drops
         by_type = self.stats.frames_by_type
         single = self._single_header
@@ -167,6 +198,7 @@ class NLinkDecoder:
                 continue
             if avail < length:
                 if plausible_prefix(spec, data, i, avail, length):
+                    self._pending = length
                     pos = i
                     break
                 drops[DropReason.BAD_STRUCTURE] += 1
@@ -191,6 +223,8 @@ class NLinkDecoder:
             by_type[spec.name] += 1
             framed += length
             pos = i + length
+            ends.append(base + pos)
+        self.frame_ends = ends
         self.stats.frames += len(out)
         self.stats.bytes_discarded += pos - framed
         self._buf = bytearray(data[pos:]) if pos < n else bytearray()
