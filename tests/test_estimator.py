@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace as _replace
 
 import numpy as np
 import pytest
@@ -18,7 +19,7 @@ from swarmd.estimation import (
     NotInitializedError,
     RelativeEstimator,
 )
-from swarmd.runtime.datums import RelativeEstimate
+from swarmd.runtime.datums import RelativeEstimate, VioStatus
 
 DT = 0.02
 ZERO = np.zeros(3)
@@ -468,3 +469,139 @@ def test_initialization_recovers_any_static_geometry(
     ]
     x0 = RelativeEstimator(self_index=i, n_drones=n).initialize(window)
     np.testing.assert_allclose(x0, pos_rel, atol=1e-7)
+
+
+# -- VIO report age, own VIO status --------------------------------------------------------------
+
+
+def _one_vio_frame(
+    age_s: float, shift: float, status: VioStatus = VioStatus.OK
+) -> tuple[RelativeEstimator, np.ndarray]:
+    """Static scene after init, one frame 20 ms later with only VIO + prior: drone 1's VIO
+    position ``shift`` m North of the truth, its report ``age_s`` old. Returns (est, x)."""
+    est = initialized()
+    vio = np.zeros((3, 3))
+    vio[1, 0] = shift
+    frame = static_frame(2.0, vio_pos=vio, det=(), peer=(), rng=())
+    frame = _replace(frame, peer_vio_times={1: 2.0 - age_s}, own_vio_status=status)
+    return est, est.update(frame)
+
+
+def _vio_prior_mean(shift: float, sigma_vio: float) -> float:
+    """The minimiser of the two linear blocks: the prior at 0 (sigma 0.6 m/s * 20 ms, nothing
+    moves) and the VIO target at ``shift``: ``shift w_vio / (w_vio + w_prior)``."""
+    w_vio, w_prior = 1.0 / sigma_vio**2, 1.0 / (0.6 * DT) ** 2
+    return shift * w_vio / (w_vio + w_prior)
+
+
+@pytest.mark.parametrize("age_s", [0.0, 0.1, 0.2])
+def test_extrapolated_peer_vio_sigma_grows_with_the_report_age(age_s: float) -> None:
+    """sigma_vio = hypot(0.05, 0.5 a_max age^2), a_max = 4 m/s^2: 0.05, 0.0539, 0.0943 m."""
+    shift = 0.5
+    est, x = _one_vio_frame(age_s, shift)
+    sigma = math.hypot(0.05, 0.5 * 4.0 * age_s**2)
+    expected = START_NED[1, 0] + _vio_prior_mean(shift, sigma)
+    assert x[1, 0] == pytest.approx(expected, abs=1e-9)
+    assert est.quality(1).blocks_used == frozenset({"vio", "prior"})
+    np.testing.assert_allclose(x[2], START_NED[2], atol=1e-12)  # drone 2's report is fresh
+    if age_s == 0.2:  # the old code weighted every report as fresh (sigma 0.05): 3.4x the pull
+        assert x[1, 0] - START_NED[1, 0] < 0.3 * _vio_prior_mean(shift, 0.05)
+
+
+def test_degraded_own_vio_scales_the_vio_sigma() -> None:
+    """Own VIO DEGRADED: sigma_vio = vio_degraded_sigma_scale (3) * 0.05 m."""
+    shift = 0.5
+    est, x = _one_vio_frame(0.0, shift, VioStatus.DEGRADED)
+    assert x[1, 0] == pytest.approx(START_NED[1, 0] + _vio_prior_mean(shift, 0.15), abs=1e-9)
+    ok = _one_vio_frame(0.0, shift)[1]
+    assert ok[1, 0] - START_NED[1, 0] > 5.0 * (x[1, 0] - START_NED[1, 0])
+    assert est.quality(1).blocks_used == frozenset({"vio", "prior"})
+
+
+def test_lost_own_vio_is_not_fused() -> None:
+    """A LOST own sample (finite, 1.5 m off) gives no VIO block and no own velocity: every row
+    holds on the prior, and nothing is counted as a rejection (the value was never offered)."""
+    est = initialized()
+    vio = np.zeros((3, 3))
+    vio[0] = [1.5, 0.0, 0.0]
+    vel = np.zeros((3, 3))
+    vel[0] = [2.0, 0.0, 0.0]  # would move the prior too
+    for k in range(1, 21):
+        frame = static_frame(2.0 + k * DT, vio_pos=vio, vel=vel, det=(), peer=(), rng=())
+        x = est.update(_replace(frame, own_vio_status=VioStatus.LOST))
+    np.testing.assert_allclose(x, START_NED, atol=1e-12)
+    assert est.quality(1).blocks_used == frozenset({"prior"})
+    assert est.rejections == {}
+    # the same samples with status OK drag both rows by the own 1.5 m
+    ok = initialized()
+    for k in range(1, 21):
+        x = ok.update(static_frame(2.0 + k * DT, vio_pos=vio, vel=vel, det=(), peer=(), rng=()))
+    assert abs(x[1, 0] - START_NED[1, 0]) > 1.0
+
+
+def test_vio_counts_as_a_measurement_at_its_report_time() -> None:
+    """Drone 1 last reported at t = 2.0 and is carried on by extrapolation (only VIO): its row
+    goes stale 1 s after the report, not 1 s after the last frame that carried it."""
+    est = initialized()
+    ages, stale = [], []
+    for k in range(1, 61):
+        frame = static_frame(2.0 + k * DT, det=(), peer=(), rng=())
+        est.update(_replace(frame, peer_vio_times={1: 2.0}))
+        ages.append(est.quality(1).age_s)
+        stale.append(est.quality(1).stale)
+    assert ages[0] == pytest.approx(DT, abs=1e-12)  # report at 2.0, frame at 2.02
+    assert ages[-1] == pytest.approx(60 * DT, abs=1e-9)
+    assert not any(stale[:49]) and all(stale[51:])  # stale past 2.0 + 1 s (k = 50 +- 1 ulp)
+    assert est.quality(1).blocks_used == frozenset({"vio", "prior"})  # still used, widened
+    assert not est.quality(2).stale and est.quality(2).age_s == 0.0  # fresh reports
+    assert est.stale() == (False, True, False)
+
+
+def test_peer_velocity_hold_runs_from_the_report_time() -> None:
+    """j's 1 m/s North report at t = 2.0, carried in every frame: the prior uses it while the
+    report is at most peer_velocity_hold_s (0.25 s) old, then holds: x moves 0.02 (the first
+    dt is 40 ms from the window's end at 1.98 s, trapezoid from the init velocity 0) + 11 * 0.02
+    = 0.24 m, not the 0.60 m of a velocity used for as long as the report is carried."""
+    est = initialized()
+    vel = np.zeros((3, 3))
+    vel[1] = [1.0, 0.0, 0.0]
+    for k in range(1, 31):
+        frame = static_frame(2.0 + k * DT, vel=vel, det=(), peer=(), rng=())
+        own_lost = (ZERO + math.nan, ZERO)  # no VIO blocks: the prior alone
+        x = est.update(_replace(frame, own_vio=own_lost, peer_vio_times={1: 2.0}))
+    assert x[1, 0] == pytest.approx(START_NED[1, 0] + 0.24, abs=1e-9)
+    np.testing.assert_allclose(x[2], START_NED[2], atol=1e-12)
+
+
+def test_vio_offset_is_not_anchored_on_a_long_extrapolated_report() -> None:
+    """A pending re-anchor waits for a report whose extrapolation bound 0.5 a_max age^2 is
+    within vio_sigma_m (age <= 0.158 s): an old report would bake its error into c_j."""
+    est = initialized()
+    est.reset_vio_offset(1)
+    est.update(_replace(static_frame(2.02), peer_vio_times={1: 2.02 - 0.3}))
+    assert not est.quality(1).vio_anchored
+    est.update(_replace(static_frame(2.04), peer_vio_times={1: 2.04 - 0.1}))
+    assert est.quality(1).vio_anchored
+
+
+def test_invalid_peer_vio_time_drops_that_vio() -> None:
+    est = initialized()
+    est.update(_replace(static_frame(2.02, det=(), peer=(), rng=()), peer_vio_times={1: math.nan}))
+    assert est.quality(1).blocks_used == frozenset({"prior"})
+    assert est.quality(2).blocks_used == frozenset({"vio", "prior"})
+    assert est.rejections == {"peer_vio_time_invalid": 1}
+
+
+@pytest.mark.parametrize("sigma", [1e-155, 1e-170, 1e-300])
+def test_a_tiny_detection_sigma_is_floored_not_fused_as_infinite_weight(sigma: float) -> None:
+    """A per-item sigma below ``detection_sigma_min_m`` weighs as the floor: the weight
+    1 / sigma^2 would overflow to inf (NaN estimate) or divide by zero."""
+    floor = EstimatorConfig().detection_sigma_min_m
+    results = []
+    for s in (sigma, floor):
+        est = initialized()
+        f = static_frame(100 * DT)
+        x = est.update(_replace(f, detection_sigmas={1: s}))
+        assert np.isfinite(x).all()
+        results.append(x)
+    np.testing.assert_array_equal(results[0], results[1])

@@ -42,7 +42,7 @@ from swarmd.estimation.residuals import solve as est_solve
 from swarmd.estimation.synthetic import CircleScenario, circle_flight
 from swarmd.frames import r_ned_frd, rot_x, rot_y, rot_z, wrap_pi
 from swarmd.runtime.clock import VirtualClock
-from swarmd.runtime.datums import PeerReport, RangeSample
+from swarmd.runtime.datums import PeerReport, RangeSample, VioStatus
 from swarmd.servo.bus import DynamixelBus
 from swarmd.servo.control_table import servo_model
 from swarmd.servo.driver import DynamixelServo
@@ -699,8 +699,9 @@ def _reference_update(
     blocks = [frozenset[str]()] * est.n_drones
     for j in est._neighbours:
         assert np.isfinite(x_prev[j]).all()
+        vio_age = frame.peer_vio_age.get(j, 0.0)  # the report age of j's VIO (0: fresh)
         if j in frame.peer_vel:
-            peer_vel[j], peer_vel_t[j] = frame.peer_vel[j], frame.t
+            peer_vel[j], peer_vel_t[j] = frame.peer_vel[j], frame.t - vio_age
         rel_vel = None
         if frame.t - peer_vel_t[j] <= cfg.peer_velocity_hold_s:
             path[j] += float(np.linalg.norm(peer_vel[j])) * dt
@@ -732,17 +733,23 @@ def _reference_update(
             s_prior = max(cfg.prior_sigma_mps * dt, cfg.prior_sigma_min_m)
         offset[3], iv[3] = target, 1.0 / (s_prior * s_prior)
         names.add("prior")
+        extrapolation_m = 0.5 * cfg.peer_accel_max_mps2 * vio_age * vio_age  # its error bound
         if frame.own_pos is not None and j in frame.peer_pos:
             vio_rel = frame.peer_pos[j] - frame.own_pos
             if pending[j]:
-                vio_offset[j], pending[j], at_anchor[j] = (
-                    target - vio_rel,
-                    False,
-                    (path[i], path[j]),
-                )
+                if extrapolation_m <= cfg.vio_sigma_m:
+                    vio_offset[j], pending[j], at_anchor[j] = (
+                        target - vio_rel,
+                        False,
+                        (path[i], path[j]),
+                    )
             elif np.isfinite(vio_offset[j, 0]):
                 drift = (path[i] - at_anchor[j, 0]) + (path[j] - at_anchor[j, 1])
                 s_vio = math.hypot(cfg.vio_sigma_m, cfg.vio_drift_rel * drift)
+                if frame.own_vio_degraded:
+                    s_vio *= cfg.vio_degraded_sigma_scale
+                if vio_age != 0.0:
+                    s_vio = math.hypot(s_vio, extrapolation_m)
                 offset[2], iv[2] = vio_rel + vio_offset[j], 1.0 / (s_vio * s_vio)
                 names.add("vio")
         rows.append(j)
@@ -751,8 +758,10 @@ def _reference_update(
         ranges.append(rng_m)
         range_ivs.append(rng_iv)
         blocks[j] = frozenset(names)
-        if names - {"prior"}:
+        if names & {"detection", "peer_detection", "range"}:
             state["last_meas_t"][j] = frame.t
+        elif "vio" in names:  # measured at its report time
+            state["last_meas_t"][j] = max(state["last_meas_t"][j], frame.t - vio_age)
     stack = BlockStack(
         lin_sign=np.array([-1.0, 1.0, -1.0, -1.0]),
         lin_offset=np.array(offsets),
@@ -776,7 +785,8 @@ def _reference_update(
 @pytest.mark.parametrize("use_uwb", [True, False])
 def test_estimator_update_matches_the_array_formulation(use_uwb: bool) -> None:
     """The float-per-component frame assembly == the array expressions, bit for bit, through
-    late detections, held and missing velocities, dropped VIO and VIO re-anchoring."""
+    late detections, held and missing velocities, dropped VIO and VIO re-anchoring, aged
+    (extrapolated) peer VIO, own VIO LOST or DEGRADED."""
     sc = CircleScenario(
         n_drones=5,
         radius_m=1.2,
@@ -793,7 +803,7 @@ def test_estimator_update_matches_the_array_formulation(use_uwb: bool) -> None:
     est = RelativeEstimator(2, 5, EstimatorConfig(use_uwb=use_uwb))
     est.initialize(inputs[: flight.n_static])
     rng = np.random.default_rng(3)
-    anchored = 0
+    anchored = aged_vio = 0
     for k, inp in enumerate(inputs[flight.n_static :]):
         peer_vio = dict(inp.peer_vio)
         own_vio = inp.own_vio
@@ -805,7 +815,21 @@ def test_estimator_update_matches_the_array_formulation(use_uwb: bool) -> None:
             own_vio = (own_vio[0], np.array([math.nan, 0.0, 0.0]))
         if rng.random() < 0.05:  # own VIO position rejected
             own_vio = (np.array([math.inf, 0.0, 0.0]), own_vio[1])
-        inp = _replace(inp, peer_vio=peer_vio, own_vio=own_vio)
+        # report times: fresh, radio-late, long extrapolated (past the velocity hold), absent
+        ages = [0.0, 0.03, 0.12, 0.2, 0.4, 1.3]
+        vio_times = {j: inp.t - float(rng.choice(ages)) for j in peer_vio if rng.random() < 0.8}
+        status = VioStatus.OK
+        if 150 <= k < 170:
+            status = VioStatus.DEGRADED
+        elif rng.random() < 0.03:
+            status = VioStatus.LOST
+        inp = _replace(
+            inp,
+            peer_vio=peer_vio,
+            own_vio=own_vio,
+            peer_vio_times=vio_times,
+            own_vio_status=status,
+        )
         if k in (30, 90):
             est.reset_vio_offset(int(rng.choice([0, 1, 3, 4])))
         if k == 120:
@@ -820,7 +844,11 @@ def test_estimator_update_matches_the_array_formulation(use_uwb: bool) -> None:
         for key, value in _estimator_state(est).items():
             np.testing.assert_array_equal(value, state_ref[key], err_msg=key)
         anchored += sum(est.quality(j).vio_anchored for j in est._neighbours)
-    assert anchored > 0
+        aged_vio += sum(
+            "vio" in blocks_ref[j] and inp.t - vio_times.get(j, inp.t) > 0.25
+            for j in est._neighbours
+        )
+    assert anchored > 0 and aged_vio > 0
 
 
 def _grid_position_reference(times: list[float], t_s: float) -> float | None:

@@ -2,9 +2,14 @@
 the initialization while the swarm is static, then eq. J at ``estimator.rate_hz``.
 
 Each measurement is used once: the task remembers the topic sequence numbers it consumed.
+The own VIO position is carried from its sample time to now with its velocity,
+``pos + vel (now - t_sample)``; a ``LOST`` sample is given to the estimator as no own VIO at all
+(NaN, status ``LOST``), a ``DEGRADED`` one with its status (the estimator widens the VIO blocks).
 Neighbours' VIO positions (their own frames) are carried from their report time to now with
-their reported velocity. Detections keep their capture times, which the estimator uses to move
-them to the frame time.
+their reported velocity, for up to ``safety.peer_timeout_s``, and the report time goes with them
+(``peer_vio_times``: the estimator widens the block with the age and counts it as measured at the
+report time). Detections keep their capture times, which the estimator uses to move them to the
+frame time.
 
 Initialization (phase ``initializing``): frames are collected; once the window spans
 ``init_window_s`` and every neighbour is connected to this drone by the window's detections
@@ -14,9 +19,17 @@ common-frame offset of this drone
 
     offset_i = start_0 - x_i0 - vio_i(t_init)        (offset_0 = start_0 - vio_0(t_init))
 
-(``start_0`` = drone 0's configured ``start_ned``), and tells the flight task ``init_done``;
-after ``init_timeout_s`` without all neighbours it reports ``init_failed`` with the missing ones.
-A neighbour reporting a VIO reset is re-anchored.
+(``start_0`` = drone 0's configured ``start_ned``), and tells the flight task ``init_done``.
+The connectivity check uses exactly the frames :meth:`RelativeEstimator.initialize` will use (the
+last ``init_window_s``); the solve runs on a fresh estimator, which replaces the task's only if
+every neighbour came out known, so a neighbour the checked window still misses means collecting
+on. After ``init_timeout_s`` without all neighbours it reports ``init_failed`` with the missing
+ones. No initialization while the newest own VIO sample is ``LOST``.
+
+VIO origin changes -- an own or a neighbour's VIO reset (``reset_count``), a neighbour's
+``vio_ok`` coming back, the own VIO usable again after ``LOST`` -- re-anchor the VIO offsets
+concerned once initialized; before, they restart the window (its frames mix two VIO origins,
+and the initial VIO offsets average over the window).
 """
 
 from __future__ import annotations
@@ -38,7 +51,7 @@ from swarmd.estimation import EstimatorInput, RelativeEstimator
 from swarmd.estimation.relay import connected
 from swarmd.flight.phases import Event
 from swarmd.runtime.clock import ticks
-from swarmd.runtime.datums import VioSample
+from swarmd.runtime.datums import VioSample, VioStatus
 from swarmd.runtime.supervisor import TaskContext
 
 log = structlog.get_logger(__name__)
@@ -51,6 +64,11 @@ DIVERGED_AFTER_S = 1.0
 #: The frame consensus trusts a neighbour's VIO-drift figure this long after a detection of it.
 CONSENSUS_VISION_S = 1.0
 _VISION_BLOCKS = frozenset({"detection", "peer_detection"})
+#: A solved initialization that left a neighbour unknown is retried this often (s) until
+#: ``init_timeout_s``: each try solves the whole window.
+INIT_RETRY_S = 0.5
+_NAN3 = np.full(3, np.nan)
+_NAN3.flags.writeable = False
 
 
 class EstimatorTask:
@@ -72,7 +90,9 @@ class EstimatorTask:
         self._peer_vio_ok = dict.fromkeys(state.neighbours, True)
         self._peer_resets: dict[int, int | None] = dict.fromkeys(state.neighbours, None)
         self._own_resets: int | None = None
-        self._last_vio: VioSample | None = None
+        self._own_lost = False  # the last own sample was LOST
+        self._last_vio: VioSample | None = None  # the last usable own sample
+        self._init_retry_t = -math.inf  # no initialization try before this
         self._inconsistent_since: float | None = None
         self.diverged = False
         self._window: deque[EstimatorInput] = deque()
@@ -95,15 +115,19 @@ class EstimatorTask:
         vio = s.vio.fresh(now, self.cfg.safety.vio_timeout_s)
         if vio is None:
             return None
-        if (
-            self._own_resets is not None
-            and vio.reset_count != self._own_resets
-            and self.estimator.initialized
-        ):
-            self._own_vio_reset(now, vio)
-        self._own_resets = vio.reset_count
-        self._last_vio = vio
+        usable = vio.status is not VioStatus.LOST
+        if usable:
+            reset = self._own_resets is not None and vio.reset_count != self._own_resets
+            if reset or self._own_lost:
+                self._own_origin_changed(now, vio, reset)
+            self._own_resets = vio.reset_count
+            self._last_vio = vio
+            own_vio = (vio.pos_ned + vio.vel_ned * (now - vio.t), vio.vel_ned)
+        else:
+            own_vio = (_NAN3, _NAN3)  # the LOST values may look finite: never hand them on
+        self._own_lost = not usable
         peer_vio: dict[int, tuple[NDArray[np.float64], NDArray[np.float64]]] = {}
+        peer_vio_t: dict[int, float] = {}
         peer_det: dict[int, NDArray[np.float64]] = {}
         peer_det_t: dict[int, float] = {}
         relayed: dict[tuple[int, int], NDArray[np.float64]] = {}
@@ -114,6 +138,7 @@ class EstimatorTask:
             rep = snap.value
             if now - rep.t <= self.cfg.safety.peer_timeout_s and rep.vio_ok:
                 peer_vio[j] = (rep.pos_ned + rep.vel_ned * (now - rep.t), rep.vel_ned)
+                peer_vio_t[j] = rep.t
             if snap.seq != self._seen_peer_seq[j]:
                 self._seen_peer_seq[j] = snap.seq
                 reset = (
@@ -124,6 +149,8 @@ class EstimatorTask:
                     log.warning("estimator.peer_vio_reset", peer=j, reset_count=rep.vio_reset_count)
                     self.estimator.reset_vio_offset(j)
                     self._peer_reset_t[j] = now
+                elif reset or recovered:
+                    self._restart_window(f"drone {j} VIO origin changed")
                 self._peer_resets[j] = rep.vio_reset_count
                 self._peer_vio_ok[j] = rep.vio_ok
                 p_ji = rep.detections.get(self.i)
@@ -152,7 +179,7 @@ class EstimatorTask:
                 ranges[j] = rsnap.value.raw_m
         return EstimatorInput(
             t=now,
-            own_vio=(vio.pos_ned, vio.vel_ned),
+            own_vio=own_vio,
             peer_vio=peer_vio,
             detections=detections,
             peer_detections=peer_det,
@@ -161,28 +188,66 @@ class EstimatorTask:
             detection_times=det_t,
             peer_detection_times=peer_det_t,
             relayed_detections=relayed,
+            peer_vio_times=peer_vio_t,
+            own_vio_status=vio.status,
         )
+
+    def _own_origin_changed(self, now: float, vio: VioSample, reset: bool) -> None:
+        """The own VIO reset (``reset``) or is usable again after ``LOST``: re-anchor every
+        neighbour (a reset also moves the common frame, see :meth:`_own_vio_reset`), or restart
+        the initialization window before initialization."""
+        if not self.estimator.initialized:
+            self._restart_window("own VIO reset" if reset else "own VIO back from LOST")
+        elif reset:
+            self._own_vio_reset(now, vio)
+        else:
+            log.warning("estimator.own_vio_recovered")
+            self.estimator.reset_vio_offset(self.i)
+
+    def _restart_window(self, why: str) -> None:
+        """Drop the initialization window's frames (the init timeout keeps running)."""
+        if self._window:
+            log.info("estimator.init_window_restarted", reason=why, dropped=len(self._window))
+        self._window.clear()
+
+    def _init_frames(self) -> list[EstimatorInput]:
+        """The frames :meth:`RelativeEstimator.initialize` uses: the last ``init_window_s``."""
+        window = self._window
+        oldest = window[-1].t - self.cfg.estimator.init_window_s - 1e-9
+        return [w for w in window if w.t >= oldest]
 
     def _try_initialize(self, now: float) -> None:
         window = self._window
-        if not window or window[-1].t - window[0].t < self.cfg.estimator.init_window_s:
+        cfg = self.cfg.estimator
+        if not window or window[-1].t - window[0].t < cfg.init_window_s:
             return
-        reach = connected(self.i, self._detection_links())
+        if window[-1].own_vio_status is VioStatus.LOST:
+            return  # no own VIO position to fix the common frame with
+        timeout = cfg.init_timeout_s
+        timed_out = self._init_started is not None and now - self._init_started > timeout
+        frames = self._init_frames()
+        reach = connected(self.i, self._detection_links(frames))
         missing = [j for j in self.state.neighbours if j not in reach]
         if missing:
-            timeout = self.cfg.estimator.init_timeout_s
-            if self._init_started is not None and now - self._init_started > timeout:
+            if timed_out:
                 self._fail(
                     now,
                     f"no camera detection reaches drones {missing} "
                     f"(directly or through neighbours) in {timeout:.0f} s",
                 )
             return
-        x0 = self.estimator.initialize(list(window))
+        if now < self._init_retry_t and not timed_out:
+            return
+        trial = RelativeEstimator(self.i, self.cfg.n_drones, cfg)
+        x0 = trial.initialize(frames)
         unknown = [j for j in self.state.neighbours if not np.isfinite(x0[j]).all()]
         if unknown:
-            self._fail(now, f"initialization left drones {unknown} unknown")
+            if timed_out:
+                self._fail(now, f"initialization left drones {unknown} unknown in {timeout:.0f} s")
+            else:
+                self._init_retry_t = now + INIT_RETRY_S
             return
+        self.estimator = trial
         vio_now = window[-1].own_vio[0]
         start0 = self._starts[0]
         x_i0 = np.zeros(3) if self.i == 0 else x0[0]
@@ -226,6 +291,8 @@ class EstimatorTask:
         cfg = self.cfg.estimator
         if cfg.frame_consensus_tau_s <= 0.0 or self._frame_base is None or dt <= 0.0:
             return
+        if inp.own_vio_status is VioStatus.LOST:
+            return  # no own common-frame position this frame
         now = inp.t
         for j in self._neighbours:
             if not blocks[j].isdisjoint(_VISION_BLOCKS):  # this frame's blocks of row j
@@ -295,10 +362,10 @@ class EstimatorTask:
                 return False
         return True
 
-    def _detection_links(self) -> dict[int, set[int]]:
-        """Who-saw-whom over the init window, both ways (own, peers' and relayed detections)."""
+    def _detection_links(self, frames: Sequence[EstimatorInput]) -> dict[int, set[int]]:
+        """Who-saw-whom over ``frames``, both ways (own, peers' and relayed detections)."""
         links: dict[int, set[int]] = {}
-        for w in self._window:
+        for w in frames:
             pairs = [(self.i, j) for j in w.detections]
             pairs += [(j, self.i) for j in w.peer_detections]
             pairs += list(w.relayed_detections)
@@ -360,6 +427,7 @@ class EstimatorTask:
         self.events.put_nowait(InternalEvent(Event.INIT_FAILED, reason))
         self._window.clear()
         self._init_started = None
+        self._init_retry_t = -math.inf
 
     def step(self, now: float) -> None:
         inp = self.build_input(now)
@@ -381,6 +449,7 @@ class EstimatorTask:
         if phase is None or phase.phase != "initializing":
             self._window.clear()
             self._init_started = None
+            self._init_retry_t = -math.inf
             return
         if self._init_started is None:
             self._init_started = now

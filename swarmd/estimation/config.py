@@ -52,6 +52,20 @@ class EstimatorConfig(Section):
     vio_drift_rel: float = Field(
         0.01, ge=0, description="VIO sigma growth per metre travelled (both drones), m/m"
     )
+    vio_degraded_sigma_scale: float = Field(
+        3.0,
+        ge=1.0,
+        description="VIO block sigmas are multiplied by this while the own VIO is DEGRADED",
+    )
+    peer_accel_max_mps2: float = Field(
+        4.0,
+        ge=0,
+        description=(
+            "bound on a neighbour's acceleration (the paper's peak formation acceleration): a VIO "
+            "report extrapolated over age a at constant velocity is off by at most "
+            "0.5 * peer_accel_max_mps2 * a^2, which is added (in quadrature) to its sigma, m/s^2"
+        ),
+    )
     prior_sigma_mps: float = Field(
         0.6,
         gt=0,

@@ -10,17 +10,26 @@ Per frame k and neighbour j the cost J (see :mod:`swarmd.estimation.residuals`) 
 * ``range``           ``|x| - d_ij`` with ``d_ij`` from the pair's causal SG filter, Huber;
 * ``vio``             ``(X_j - X_i) - x`` with ``X_j - X_i = vio_j - vio_i + c_j``: the VIO offset
   ``c_j`` is fixed when j is anchored (at :meth:`RelativeEstimator.initialize`, or on the first
-  frame after :meth:`RelativeEstimator.reset_vio_offset`); sigma
-  ``hypot(vio_sigma_m, vio_drift_rel * s)`` grows with the path ``s`` both drones flew since;
+  frame after :meth:`RelativeEstimator.reset_vio_offset` whose VIO of j is recent enough,
+  ``0.5 a_max age^2 <= vio_sigma_m``); sigma
+  ``hypot(g * hypot(vio_sigma_m, vio_drift_rel * s), 0.5 * a_max * age^2)``: the drift part
+  grows with the path ``s`` both drones flew since, ``g = vio_degraded_sigma_scale`` while the
+  own VIO is DEGRADED (1 otherwise), and ``vio_j`` extrapolated by the daemon from a report
+  ``age`` seconds old at that report's velocity is off by at most ``0.5 a_max age^2`` if j
+  accelerates by at most ``a_max = peer_accel_max_mps2``. No own VIO (missing, or LOST) or no
+  VIO of j: no block;
 * ``prior``           ``x(k-1) + dv dt - x`` with ``dv = v_j - v_i`` averaged over the interval
-  (trapezoid), sigma ``prior_sigma_mps * dt``; when a velocity is unknown the prior holds
-  ``x(k-1)`` with the looser ``hold_sigma_mps * dt``.
+  (trapezoid), sigma ``prior_sigma_mps * dt``; when a velocity is unknown -- own missing or
+  LOST, or j's last report older than ``peer_velocity_hold_s`` (its report time, not the frame
+  that carried it) -- the prior holds ``x(k-1)`` with the looser ``hold_sigma_mps * dt``.
 
 A detection captured ``age`` seconds before the frame (camera pipeline, radio) is first moved to
 the frame time with the relative velocity: ``p_ij + dv age``, ``p_ji - dv age``.
 
 Each block exists only when its data arrived this frame (and its ablation switch is on); the prior
-is always there, so every row stays solvable. Rows are independent given the frame, and are solved
+is always there, so every row stays solvable. A row's last-measurement time (``age_s``, ``stale``)
+is the frame time for a detection or range, and the report time ``t - age`` for a VIO block, so a
+neighbour heard of only through extrapolated VIO goes stale ``stale_after_s`` after its report. Rows are independent given the frame, and are solved
 together by the batched Gauss-Newton in :func:`swarmd.estimation.residuals.solve`, warm-started
 from ``x(k-1)``.
 
@@ -74,6 +83,7 @@ _BLOCK_NAMES = (DETECTION, PEER_DETECTION, RANGE, VIO, PRIOR)
 _DETECTION_BIT, _PEER_DETECTION_BIT, _RANGE_BIT, _VIO_BIT, _PRIOR_BIT = 1, 2, 4, 8, 16
 _VISION_MASK = _DETECTION_BIT | _PEER_DETECTION_BIT
 _MEASUREMENT_MASK = _DETECTION_BIT | _PEER_DETECTION_BIT | _RANGE_BIT | _VIO_BIT
+_FRESH_MASK = _DETECTION_BIT | _PEER_DETECTION_BIT | _RANGE_BIT  # measured at the frame time
 _BLOCK_SETS = tuple(
     frozenset(name for k, name in enumerate(_BLOCK_NAMES) if mask >> k & 1)
     for mask in range(1 << len(_BLOCK_NAMES))
@@ -125,8 +135,8 @@ class NotInitializedError(RuntimeError):
 class NeighbourQuality:
     """How much to trust row j.
 
-    ``age_s`` is the time since the last measurement block (detection either way, range or VIO;
-    inf if never); ``stale`` is ``age_s > stale_after_s`` or not initialised; ``blocks_used`` are
+    ``age_s`` is the time since the last measurement block (detection either way or range at its
+    frame time, VIO at its report time; inf if never); ``stale`` is ``age_s > stale_after_s`` or not initialised; ``blocks_used`` are
     the blocks of the last solve; ``cov_ned`` is the Gauss-Newton covariance ``H^-1`` (m^2, NED).
     """
 
@@ -179,7 +189,7 @@ class RelativeEstimator:
         self._anchor_pending = [False] * n
         self._peer_vel = [_NAN3] * n
         self._peer_speed = [math.nan] * n  # |peer_vel|
-        self._peer_vel_t = [-math.inf] * n
+        self._peer_vel_t = [-math.inf] * n  # report time of _peer_vel
         self._prev_rel_vel = [_NAN3] * n
         self._path_m = [0.0] * n  # distance flown per drone since initialize (own row = i)
         self._path_at_anchor_m = [(0.0, 0.0)] * n  # (own, peer) path when j was anchored
@@ -276,7 +286,7 @@ class RelativeEstimator:
             for j, v in f.peer_vel.items():
                 self._peer_vel[j] = v.tolist()
                 self._peer_speed[j] = _norm(v)
-                self._peer_vel_t[j] = f.t
+                self._peer_vel_t[j] = f.t - f.peer_vio_age.get(j, 0.0)
         if last.own_vel is not None:
             own_vel = last.own_vel.tolist()
             for j in self._neighbours:
@@ -392,13 +402,18 @@ class RelativeEstimator:
         for j in self._neighbours:
             names = used.get(j, 0)
             self._blocks[j] = _BLOCK_SETS[names]
-            if names & _MEASUREMENT_MASK:
+            if names & _FRESH_MASK:
                 self._last_meas_t[j] = frame.t
+            elif names & _VIO_BIT:  # measured when j reported it, not now
+                t_report = frame.t - frame.peer_vio_age.get(j, 0.0)
+                if t_report > self._last_meas_t[j]:
+                    self._last_meas_t[j] = t_report
         self._t_prev = frame.t
         return self.estimate()
 
     def reset_vio_offset(self, j: int) -> None:
-        """Re-anchor neighbour j's VIO offset on the next frame carrying both VIO positions.
+        """Re-anchor neighbour j's VIO offset on the next frame carrying both VIO positions (j's
+        report recent enough, see :meth:`_fresh_enough_to_anchor`; the own one not LOST).
 
         Call it when j reports a VIO reset or jump; ``j == self_index`` (own VIO reset) re-anchors
         every neighbour. The new offset is derived from the motion-prior prediction of that frame,
@@ -461,12 +476,15 @@ class RelativeEstimator:
     # -- internals --------------------------------------------------------------------------
 
     def _peer_velocity(self, frame: CleanFrame, j: int, dt: float) -> Vec | None:
-        """j's velocity this frame (or its last one within the hold time); integrates its path."""
+        """j's velocity this frame (or its last one within the hold time); integrates its path.
+
+        The hold runs from the velocity's report time ``t - age``: a report the daemon keeps
+        extrapolating is no fresher for arriving in every frame."""
         if j in frame.peer_vel:
             vel = frame.peer_vel[j]
             self._peer_vel[j] = vel.tolist()
             self._peer_speed[j] = _norm(vel)
-            self._peer_vel_t[j] = frame.t
+            self._peer_vel_t[j] = frame.t - frame.peer_vio_age.get(j, 0.0)
         if frame.t - self._peer_vel_t[j] > self._peer_velocity_hold_s:
             return None
         self._path_m[j] += self._peer_speed[j] * dt
@@ -520,12 +538,17 @@ class RelativeEstimator:
     def _vio_block(
         self, own_pos: Vec | None, frame: CleanFrame, j: int, prediction: Vec
     ) -> tuple[Vec, float] | None:
-        """VIO target ``vio_j - vio_i + c_j`` and its drift-grown sigma; anchors a pending j."""
+        """VIO target ``vio_j - vio_i + c_j`` and its sigma (drift-grown, DEGRADED-scaled, widened
+        by the report age, see the module doc); anchors a pending j."""
         if own_pos is None or j not in frame.peer_pos:
             return None
         p = frame.peer_pos[j].tolist()
         vio_rel = [p[0] - own_pos[0], p[1] - own_pos[1], p[2] - own_pos[2]]
+        cfg = self.config
+        age = frame.peer_vio_age.get(j, 0.0)
         if self._anchor_pending[j]:
+            if not self._fresh_enough_to_anchor(age):
+                return None  # the offset would keep the extrapolation error for good
             self._anchor(
                 j,
                 [
@@ -541,10 +564,18 @@ class RelativeEstimator:
         own_at_anchor, peer_at_anchor = self._path_at_anchor_m[j]
         own_path = self._path_m[self.self_index] - own_at_anchor
         peer_path = self._path_m[j] - peer_at_anchor
-        sigma = math.hypot(
-            self.config.vio_sigma_m, self.config.vio_drift_rel * (own_path + peer_path)
-        )
+        sigma = math.hypot(cfg.vio_sigma_m, cfg.vio_drift_rel * (own_path + peer_path))
+        if frame.own_vio_degraded:
+            sigma *= cfg.vio_degraded_sigma_scale
+        if age != 0.0:
+            sigma = math.hypot(sigma, 0.5 * cfg.peer_accel_max_mps2 * age * age)
         return [vio_rel[0] + c[0], vio_rel[1] + c[1], vio_rel[2] + c[2]], sigma
+
+    def _fresh_enough_to_anchor(self, age: float) -> bool:
+        """An offset is only anchored on a VIO report whose extrapolation bound
+        ``0.5 a_max age^2`` is within ``vio_sigma_m`` (the anchoring sigma)."""
+        cfg = self.config
+        return 0.5 * cfg.peer_accel_max_mps2 * age * age <= cfg.vio_sigma_m
 
     def _anchor(self, j: int, offset_ned: Vec) -> None:
         self._vio_offset[j] = offset_ned
@@ -572,9 +603,16 @@ class RelativeEstimator:
         ]
 
     def _anchor_from_window(self, j: int, frames: list[CleanFrame]) -> None:
-        """``c_j = x_ij^0 - mean(vio_j - vio_i)`` over the window, or pending if j's VIO is absent."""
+        """``c_j = x_ij^0 - mean(vio_j - vio_i)`` over the window, or pending if j's VIO is absent.
+
+        Frames whose VIO of j is too old to anchor on (see :meth:`_fresh_enough_to_anchor`) are
+        left out."""
         rel = [
-            f.peer_pos[j] - f.own_pos for f in frames if f.own_pos is not None and j in f.peer_pos
+            f.peer_pos[j] - f.own_pos
+            for f in frames
+            if f.own_pos is not None
+            and j in f.peer_pos
+            and self._fresh_enough_to_anchor(f.peer_vio_age.get(j, 0.0))
         ]
         if rel:
             self._anchor(j, (self._x[j] - np.mean(rel, axis=0)).tolist())

@@ -8,7 +8,14 @@ radio). ``ranges[j] = d_ij`` is the raw UWB distance, metres. Optional ``*_sigma
 config's distance-based detection sigma per item (the vision layer's quality figure), metres.
 Optional ``*_times`` give a detection's capture time on this daemon's clock (seconds; default
 ``t``): the estimator moves a late detection to ``t`` with the relative velocity. Peer VIO is
-expected at ``t`` (the daemon extrapolates the last report with its velocity).
+expected at ``t``: the daemon extrapolates the last report with its velocity,
+``pos + vel (t - t_report)``, and gives the report time in ``peer_vio_times[j]`` (default ``t``,
+a fresh report); the estimator widens that VIO block by the extrapolation's error bound and
+counts it as a measurement at ``t_report``, not ``t``. ``own_vio_status`` is the own odometry's
+health (:class:`~swarmd.runtime.datums.VioStatus`): ``LOST`` means the own position and velocity
+are not used this frame (as if missing), ``DEGRADED`` that every VIO block's sigma is multiplied
+by ``vio_degraded_sigma_scale``; ``OK`` and ``RESET`` are used as they are (a reset is signalled
+to the estimator by :meth:`~swarmd.estimation.RelativeEstimator.reset_vio_offset`).
 ``relayed_detections[(j, k)] = p_jk`` is neighbour j's detection of another drone k (k minus j,
 j's local NED), relayed in j's state message: the initialization composes them to reach drones
 that no camera pairs with this drone directly (:mod:`swarmd.estimation.relay`).
@@ -27,6 +34,7 @@ import structlog
 from numpy.typing import ArrayLike, NDArray
 
 from swarmd.estimation.config import EstimatorConfig
+from swarmd.runtime.datums import VioStatus
 
 _log = structlog.get_logger(__name__)
 
@@ -52,6 +60,8 @@ class EstimatorInput:
     detection_times: Mapping[int, float] = field(default_factory=dict)
     peer_detection_times: Mapping[int, float] = field(default_factory=dict)
     relayed_detections: Mapping[tuple[int, int], ArrayLike] = field(default_factory=dict)
+    peer_vio_times: Mapping[int, float] = field(default_factory=dict)
+    own_vio_status: VioStatus = VioStatus.OK
 
 
 @dataclass(slots=True)
@@ -67,6 +77,9 @@ class CleanFrame:
     peer_detections: dict[int, tuple[Vec3, float, float]]  # p_ji, sigma_m, age_s
     ranges: dict[int, float]
     relayed: dict[tuple[int, int], tuple[Vec3, float]] = field(default_factory=dict)  # p_jk, sigma
+    # t - report time of each peer_pos/peer_vel entry (>= 0; absent: 0, a fresh report)
+    peer_vio_age: dict[int, float] = field(default_factory=dict)
+    own_vio_degraded: bool = False  # own VIO DEGRADED: VIO block sigmas scaled up
 
 
 class InputChecker:
@@ -131,7 +144,7 @@ class InputChecker:
             return default
         s = sigmas[j]
         if isinstance(s, _REAL) and math.isfinite(s) and s > 0.0:
-            return float(s)
+            return max(float(s), self._detection_sigma_min_m)  # the floor holds for overrides too
         self.reject(f"{what}_sigma_invalid", peer=j)
         return default
 
@@ -187,15 +200,28 @@ class InputChecker:
             self.reject("frame_time_nonfinite")
             return None
         frame = CleanFrame(float(inp.t), None, None, {}, {}, {}, {}, {})
-        frame.own_pos, frame.own_vel = self._pos_vel(inp.own_vio, "own_vio", None)
+        status = inp.own_vio_status
+        if status is not VioStatus.LOST:  # LOST: finite but meaningless, never fused
+            frame.own_pos, frame.own_vel = self._pos_vel(inp.own_vio, "own_vio", None)
+            frame.own_vio_degraded = status is VioStatus.DEGRADED
+        vio_times = inp.peer_vio_times
         for j, pv in inp.peer_vio.items():
             if not self._peer_ok(j, "peer_vio"):
                 continue
+            age = 0.0
+            if j in vio_times:
+                t_report = vio_times[j]
+                if not isinstance(t_report, _REAL) or not math.isfinite(t_report):
+                    self.reject("peer_vio_time_invalid", peer=int(j))
+                    continue  # an unknown report age: the extrapolation cannot be bounded
+                age = max(frame.t - float(t_report), 0.0)
             pos, vel = self._pos_vel(pv, "peer_vio", j)
             if pos is not None:
                 frame.peer_pos[int(j)] = pos
             if vel is not None:
                 frame.peer_vel[int(j)] = vel
+            if age != 0.0 and (pos is not None or vel is not None):
+                frame.peer_vio_age[int(j)] = age
         for j, p in inp.detections.items():
             if self._peer_ok(j, "detection") and (
                 det := self._detection(

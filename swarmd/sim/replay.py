@@ -22,6 +22,7 @@ from pydantic import ValidationError
 from swarmd.config import SwarmConfig
 from swarmd.estimation import EstimatorInput, RelativeEstimator
 from swarmd.estimation.config import EstimatorConfig
+from swarmd.runtime.datums import VioStatus
 from swarmd.sim.metrics import RelativeErrors, interpolate_truth
 from swarmd.sim.recording import LogFormatError, read_log
 
@@ -48,6 +49,8 @@ def input_from_record(r: dict[str, Any]) -> EstimatorInput:
             peer_detection_times={
                 int(j): float(s) for j, s in r.get("peer_detection_times", {}).items()
             },
+            peer_vio_times={int(j): float(s) for j, s in r.get("peer_vio_times", {}).items()},
+            own_vio_status=VioStatus(r.get("own_vio_status", "ok")),
         )
     except (KeyError, TypeError, ValueError) as exc:
         raise LogFormatError(f"bad estimator input record: {exc}") from None

@@ -504,6 +504,8 @@ def estimator_input_record(inp: Any) -> dict[str, Any]:
         "detection_sigmas": {str(j): float(s) for j, s in inp.detection_sigmas.items()},
         "detection_times": {str(j): float(s) for j, s in inp.detection_times.items()},
         "peer_detection_times": {str(j): float(s) for j, s in inp.peer_detection_times.items()},
+        "peer_vio_times": {str(j): float(s) for j, s in inp.peer_vio_times.items()},
+        "own_vio_status": inp.own_vio_status.value,
     }
 
 
