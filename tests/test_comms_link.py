@@ -345,6 +345,57 @@ async def test_operator_retries_until_every_drone_acks() -> None:
         await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 1.0)
 
 
+async def test_formation_start_time_is_the_same_on_every_drone_whichever_copy_it_heard() -> None:
+    from swarmd.comms.operator import FORMATION_START_LEAD_S, command_and_collect
+
+    clock = MonotonicClock()
+    port = free_port()
+    group = f"239.255.{random.randint(1, 254)}.{random.randint(1, 254)}"
+    links: list[SwarmLink] = []
+    for index in (0, 2, OPERATOR):
+        transport = await UdpTransport.open(
+            clock=clock, mode="multicast", port=port, group=group, ttl=0
+        )
+        links.append(make_link(index, transport, clock))
+    *drones, op = links
+    heard: dict[int, tuple[float, float]] = {}  # drone -> (reception time, start_t)
+    skip_first = {1}  # drones[1] (drone 2) misses the first copy: it acts on a re-send
+
+    async def serve(k: int) -> None:
+        link = drones[k]
+        while True:
+            cmd = await link.commands.get()
+            if k in skip_first:
+                skip_first.discard(k)
+                continue
+            assert cmd.start_t is not None
+            heard.setdefault(k, (clock.now(), cmd.start_t))
+            await link.send(
+                Ack(t=clock.now(), command_id=cmd.command_id, kind=cmd.kind, accepted=True)
+            )
+
+    tasks = [asyncio.create_task(link.run()) for link in links]
+    tasks += [asyncio.create_task(serve(k)) for k in range(2)]
+    try:
+        await asyncio.sleep(0.1)  # states first: the drones know no operator clock yet anyway
+        sent = clock.now()
+        acks = await command_and_collect(
+            op, CommandKind.FORMATION_START, command_id=77, speed_mps=1.0,
+            start_positions_ned=((0.0, 0.0, -1.0),) * N, timeout_s=2.0, retry_s=0.1,
+        )  # fmt: skip
+        assert sorted(acks) == [0, 2]
+        (t_first, start_a), (t_resend, start_b) = heard[0], heard[1]
+        assert t_resend - t_first >= 0.09  # drone 2 acted on a copy sent a retry later ...
+        assert abs(start_a - start_b) < 0.005  # ... and starts the reference with drone 0
+        assert start_a == pytest.approx(sent + FORMATION_START_LEAD_S, abs=0.02)
+    finally:
+        for t in tasks[len(links) :]:
+            t.cancel()
+        for link in links:
+            await link.transport.close()
+        await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 1.0)
+
+
 def test_state_from_vio_and_detections() -> None:
     from swarmd.runtime.datums import Detection, VioSample, VioStatus
 

@@ -176,7 +176,7 @@ async def test_operator_commands_need_the_swarm_key(daemon: Daemon) -> None:
     assert [c.command_id for c in daemon.commands] == [2, 3]
     # a drone holding the swarm key cannot command its neighbours
     header = struct.pack("<BBHBIq", VERSION, 2, SWARM_ID, 2, 1, round(clock.now() * 1e6))
-    body = struct.pack("<IBBfB", 9, 0xFF, int(CommandKind.LAND), 0.0, 0)
+    body = struct.pack("<IBBfiB", 9, 0xFF, int(CommandKind.LAND), 0.0, 0, 0)
     assert await daemon.deliver(signed(2, header + body)) == {"sender": 1}
     assert [c.command_id for c in daemon.commands] == [2, 3]
 

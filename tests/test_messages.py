@@ -107,9 +107,12 @@ def test_command_and_ack_round_trip() -> None:
     op, d1 = codec(OPERATOR), codec(1)
     cmd = Command(t=5.0, command_id=77, kind=CommandKind.FORMATION_START, target=1, speed_mps=1.5)
     data = op.encode(cmd)
-    assert len(data) == COMMAND_LEN == 44
+    assert len(data) == COMMAND_LEN == 48
     got = d1.decode(data, now=0.0)
-    assert got == Command(5.0, 77, CommandKind.FORMATION_START, 1, 1.5, sender=OPERATOR, seq=1)
+    start = 5.0  # a formation start without a start time starts at its own time stamp
+    assert got == Command(
+        5.0, 77, CommandKind.FORMATION_START, 1, 1.5, start_t=start, sender=OPERATOR, seq=1
+    )
     ack = Ack(
         t=6.0,
         command_id=77,
@@ -209,7 +212,9 @@ def _forge(sender: int, body: bytes) -> bytes:
 def test_authentic_but_invalid_contents_are_refused() -> None:
     rx = codec(0)
     header = struct.pack("<BBHBIq", VERSION, 2, 7, 1, 1, 0)  # a command from drone 1
-    cmd = _forge(1, header + struct.pack("<IBBfB", 1, ALL_DRONES, int(CommandKind.LAND), 0.0, 0))
+    cmd = _forge(
+        1, header + struct.pack("<IBBfiB", 1, ALL_DRONES, int(CommandKind.LAND), 0.0, 0, 0)
+    )
     with pytest.raises(UnknownSenderError):
         rx.decode(cmd, now=0.0)
     header = struct.pack("<BBHBIq", VERSION, 1, 7, 1, 2, 0)
@@ -424,3 +429,19 @@ def test_formation_start_carries_start_positions_and_ack_a_position() -> None:
     assert isinstance(back, Ack)
     assert back.pos_ned == (1.23, -0.5, -1.0)
     assert op.decode(d2.encode(Ack(3.0, 10, CommandKind.LAND, True)), now=0.0).pos_ned is None  # type: ignore[union-attr]
+
+
+def test_formation_start_time_travels_relative_to_the_message_time() -> None:
+    op, d2 = codec(OPERATOR), codec(2)
+    starts = ((0.0, 0.0, -1.0),) * 4
+    cmd = Command(t=100.0, command_id=5, kind=CommandKind.FORMATION_START, speed_mps=1.0,
+                  start_positions_ned=starts, start_t=100.4321235)  # fmt: skip
+    got = d2.decode(op.encode(cmd), now=0.0)
+    assert isinstance(got, Command)
+    assert got.start_t == pytest.approx(100.432124, abs=1e-9)  # 1 us on the wire
+    assert got.t == 100.0
+    land = d2.decode(op.encode(Command(t=101.0, command_id=6, kind=CommandKind.LAND)), now=1.0)
+    assert isinstance(land, Command) and land.start_t is None  # only a formation start has one
+    too_far = dataclasses.replace(cmd, start_t=100.0 + 2200.0)  # beyond the i32 microseconds
+    with pytest.raises(BadFormatError, match="formation start"):
+        op.encode(too_far)

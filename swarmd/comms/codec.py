@@ -1,6 +1,6 @@
 """``SwarmCodec``: the authenticated, versioned binary wire format of swarm messages.
 
-Wire layout (little-endian, ``struct``), version 2::
+Wire layout (little-endian, ``struct``), version 3 (2 had no formation start time)::
 
     header   17 B   u8 version | u8 kind | u16 swarm_id | u8 sender | u32 seq | i64 t_us
     body      *     kind-specific, below
@@ -11,9 +11,11 @@ Wire layout (little-endian, ``struct``), version 2::
              | u8 flags (bit 0 vio_ok, bit 1 frame offset present, bits 4-7 vio_reset_count
              mod 16) | u32 plan_version | 3 x f32 frame_offset_ned m (zero when absent)
              | u8 n_det | n_det x (u8 peer | 3 x i16 p_ned mm)
-    command  11 B + 6 B per start position
-             u32 command_id | u8 target | u8 kind | f32 speed_mps | u8 n_starts
-             | n_starts x 3 x i16 start_ned cm (formation start: every drone's position)
+    command  15 B + 6 B per start position
+             u32 command_id | u8 target | u8 kind | f32 speed_mps
+             | i32 start_dt_us (formation start: the reference's time zero minus t_us)
+             | u8 n_starts | n_starts x 3 x i16 start_ned cm (formation start: every drone's
+             position)
     ack      18 B   u32 command_id | u8 kind | u8 accepted | u8 reason | u8 phase
              | u16 battery mV (0xFFFF unknown) | u8 estimate_quality /255 | u8 link_quality /255
              | 3 x i16 pos_ned cm (all -32768: unknown)
@@ -26,24 +28,59 @@ Values outside these ranges, or NaN, are refused on encode, never clipped.
 Byte budget against the LinkTrack user-data limit (``max_payload``, default 224 B, the low end of
 Nooploop's 224-250 B per frame): a state message is ``72 + 7 (N - 1)`` bytes when the sender sees
 all ``N - 1`` neighbours: 4 drones 93 B, 8 drones 121 B, 16 drones 177 B; up to 22 drones fit
-(219 B). A command is 44 B (a formation start with the positions of 16 drones 140 B), an ack
+(219 B). A command is 48 B (a formation start with the positions of 16 drones 144 B), an ack
 51 B.
 
 Authentication: a key per sender, derived HKDF-style (RFC 5869, with ``hmac``) from the swarm key,
 ``PRK = HMAC(salt = "swarmd/link/v1" | swarm_id, swarm_key)``, ``K_s = HMAC(PRK, "sender" | s | 1)``,
-so one sender's messages can never be passed off as another's, and a different swarm id gives
-unrelated keys. The tag is 16 bytes (HMAC-SHA-256-128, as RFC 4868 specifies for IPsec): forging
-needs ~2^127 online guesses, each one a frame on a 25 Hz radio; the budget above leaves room for
-it, so there is no reason to go shorter. The operator (ground station) is sender ``OPERATOR`` (255)
-and needs the swarm key like every drone.
+and a different swarm id gives unrelated keys. A tag that verifies proves the message was made by a
+holder of the swarm key, as the sender it names: without the key no one can pass a message off as
+any sender's; but every key holder (every drone, every ground station) can derive every sender's
+key, so a key holder can sign as any sender, the operator included. The tag is 16 bytes
+(HMAC-SHA-256-128, as RFC 4868 specifies for IPsec): forging needs ~2^127 online guesses, each one a
+frame on a 25 Hz radio; the budget above leaves room for it, so there is no reason to go shorter.
+The operator (ground station) is sender ``OPERATOR`` (255) and needs the swarm key like every drone.
 
-Replay protection: per sender, the sequence number must increase, and the time stamp must lie
-within ``replay_window_s`` of the receiver's clock once mapped with the estimated clock offset
-(:class:`MinOffsetEstimator`): ``|t_recv - (t_send + offset)| <= window``. The first message from a
-sender, or the first after ``resync_after_s`` with nothing accepted from it (a restarted sender
-restarts its sequence and its clock), starts a new session: sequence and offset are taken from it
-(trust on first use, logged). The residual risk is documented: an attacker who recorded a sender
-and silences it (jamming) for ``resync_after_s`` can replay the recording to a receiver.
+Replay protection. Each message is stamped ``(t_us, seq)``: ``t_us`` on the sender's clock (the
+daemons' and the operator CLI's: ``time.monotonic``, which keeps increasing across process restarts
+on one host and restarts only with the host), ``seq`` its codec's counter (restarts at 1 with the
+process). Per sender and per message kind (state, command, ack: one stream each, as a drone's states
+carry the VIO sample time and its acks the answer time, and they travel on different channels), a
+message must be lexicographically newer than the newest accepted one, ``(t_us, seq) > (t_us',
+seq')`` (else ``replay``): equal time stamps are ordered by sequence, and a restarted sender process
+on the same host (an operator CLI run right after another, a restarted daemon) is newer at once. And
+its time stamp must lie within ``replay_window_s`` of the receiver's clock once mapped with the
+estimated clock offset (:class:`MinOffsetEstimator`): ``|t_recv - (t_send + offset)| <= window``
+(else ``stale``/``future``). The first message from a sender, or the first after ``resync_after_s``
+with nothing accepted from it, starts a new session: stamps and offset are taken from it (trust on
+first use, logged; ``older_session_start`` when it is not newer than the replaced session's newest
+message of its kind, i.e. a rebooted sender host or a replay). The replaced session is remembered: a
+later message that the new session refuses but the old one would take (newer than anything either
+accepted, fresh under the old offset, mapped by it to after the new session began) shows that the
+sender never restarted its clock, so the new session was started by a replayed or long-delayed
+message, and the old one is restored (``session_restores``, logged).
+
+What a replay can and cannot do (an attacker with a radio, with or without the key):
+
+* Within a session nothing already accepted, nor anything older than it of its kind, is accepted
+  again; a message the receiver never got is accepted at most once, within ``replay_window_s`` of
+  its sending time (a delayed message, not a replay).
+* After ``resync_after_s`` without an accepted message from a sender, a recorded authentic message
+  of it is accepted as a session start however old it is, and so are the recording's later
+  messages replayed with their original spacing: the codec cannot tell this from the first messages
+  of a rebooted sender host (its clock restarted; the wire carries no boot counter). The operator is
+  quiet by nature (it sends only while a command is given), so a recorded operator command replayed
+  any time after 3 s of operator silence is accepted -- no jamming needed. A drone is silent that
+  long only when jammed; a replayed state then maps its old time stamp to now (a stale position
+  taken as current) and sets a wrong offset. Either way the sender's next genuine message restores
+  its session and ends the replay (the replayed messages were already delivered).
+* A receiver keeps sessions in memory only: a restarted daemon (or a ``forget``) accepts a
+  recording of every sender as a session start.
+* Repeated commands are filtered above the codec, by command id, in the daemon's bounded in-memory
+  cache of answered ids: a replayed command executes again once its id has left the cache or the
+  daemon restarted. Closing this needs a receiver nonce or persistent state, not this wire format.
+* A second operator host (another clock) is refused while the first one's session is live, as it
+  was with sequence numbers alone; it is accepted after ``resync_after_s`` of silence.
 """
 
 from __future__ import annotations
@@ -88,7 +125,7 @@ from swarmd.comms.messages import (
 )
 from swarmd.frames import wrap_pi
 
-VERSION = 2
+VERSION = 3
 TAG_LEN = 16
 DEFAULT_MAX_PAYLOAD = 224
 
@@ -98,7 +135,7 @@ KIND_ACK = 3
 
 _HEADER = struct.Struct("<BBHBIq")
 _STATE = struct.Struct("<BBHBIq3f3hhBBI3fB")  # header + fixed state body, packed in one call
-_COMMAND = struct.Struct("<BBHBIqIBBfB")
+_COMMAND = struct.Struct("<BBHBIqIBBfiB")
 _ACK = struct.Struct("<BBHBIqIBBBBHBBhhh")
 _START = struct.Struct("<hhh")
 
@@ -115,6 +152,7 @@ MAX_DETECTION_M = 32.767
 _YAW_SCALE = 10000.0
 _I16 = 32767
 _U32 = 0xFFFFFFFF
+_I32 = 2.0**31
 _FLAG_VIO_OK = 0x01
 _FLAG_FRAME = 0x02
 _FLAGS_KNOWN = 0xF3
@@ -194,9 +232,37 @@ class _Hmac:
 
 @dataclass(slots=True)
 class _PeerSession:
-    last_seq: int
+    newest: dict[int, tuple[int, int]]  # per message kind: (t_us, seq) of the newest accepted
+    started: float  # our clock when its first message was accepted
     last_accept: float
     offset: MinOffsetEstimator
+    previous: _PeerSession | None = None  # the session this one replaced after a silence
+
+    def admit(
+        self, sender: int, kind: int, stamp: tuple[int, int], now: float, window: float
+    ) -> None:
+        """Accept a message stamped ``(t_us, seq)`` into this session, or raise why not.
+
+        Not newer than the newest accepted message of its kind: ``replay``, except that one
+        with a newer sequence number (a sender's mis-stamped message) outside the window is
+        reported ``stale``/``future`` first."""
+        newest = self.newest.get(kind)
+        older = newest is not None and stamp <= newest
+        if newest is not None and older and stamp[1] <= newest[1]:
+            raise ReplayError(f"sender {sender}: (t_us, seq) {stamp} not after {newest}")
+        t_send = stamp[0] * 1e-6
+        offset = self.offset.offset
+        assert offset is not None  # a session always holds its first observation
+        lateness = now - t_send - offset
+        if lateness > window:
+            raise StaleError(f"sender {sender}: message {lateness:.3f} s late")
+        if lateness < -window:
+            raise FutureError(f"sender {sender}: message {-lateness:.3f} s early")
+        if older:
+            raise ReplayError(f"sender {sender}: (t_us, seq) {stamp} not after {newest}")
+        self.offset.update(t_send, now)
+        self.newest[kind] = stamp
+        self.last_accept = now
 
 
 class SwarmCodec:
@@ -250,6 +316,12 @@ class SwarmCodec:
         self.rejections: Counter[str] = Counter()
         self.session_starts: Counter[int] = Counter()  # per sender: first contact + resyncs
         self.new_session = False  # the last accepted message started a session (log it)
+        self.session_restores: Counter[int] = Counter()  # per sender: bogus session starts undone
+        self.restored_session = False  # the last accepted message undid a session start (log it)
+        # the last accepted message started a session although it is not newer than the last
+        # session's newest message of its kind: a rebooted sender (clock restarted) or a replay
+        self.older_session_start = False
+        self.older_session_starts: Counter[int] = Counter()
 
     @property
     def is_operator(self) -> bool:
@@ -333,9 +405,15 @@ class SwarmCodec:
         starts = m.start_positions_ned or ()
         if len(starts) > self.n_drones:
             raise BadFormatError(f"{len(starts)} start positions for {self.n_drones} drones")
+        start_dt_us = 0
+        if m.start_t is not None:
+            dt = (m.start_t - m.t) * 1e6
+            if not (math.isfinite(dt) and -_I32 <= dt < _I32):
+                raise BadFormatError(f"formation start {m.start_t} s too far from {m.t} s")
+            start_dt_us = round(dt)
         head = _COMMAND.pack(
             VERSION, KIND_COMMAND, self.swarm_id, self.self_index, seq, t_us,
-            m.command_id, m.target, int(m.kind), m.speed_mps, len(starts),
+            m.command_id, m.target, int(m.kind), m.speed_mps, start_dt_us, len(starts),
         )  # fmt: skip
         return head + b"".join(
             _START.pack(*_scaled3(np.asarray(p, dtype=np.float64), _CM, "start position (cm)"))
@@ -419,7 +497,7 @@ class SwarmCodec:
             message = self._parse_command(data, sender, seq, t_send)
         else:
             message = self._parse_ack(data, sender, seq, t_send)
-        self._check_fresh(sender, seq, t_send, now)
+        self._check_fresh(sender, kind, seq, t_us, now)
         return message
 
     def _parse_state(self, data: bytes, n: int, sender: int, seq: int, t: float) -> StateMessage:
@@ -471,7 +549,7 @@ class SwarmCodec:
         if sender != OPERATOR:
             raise UnknownSenderError(f"command from drone {sender}: only the operator commands")
         f = _COMMAND.unpack_from(data)
-        command_id, target, kind, speed, n_starts = f[6], f[7], f[8], f[9], f[10]
+        command_id, target, kind, speed, start_dt_us, n_starts = f[6:12]
         if n_starts > self.n_drones:
             raise BadFormatError(f"{n_starts} start positions for {self.n_drones} drones")
         starts = tuple(
@@ -486,9 +564,11 @@ class SwarmCodec:
             raise BadFormatError(f"command target {target} is not a drone of this swarm")
         if not (math.isfinite(speed) and 0.0 <= speed < 100.0):
             raise BadFormatError(f"command speed {speed} m/s outside 0..100")
+        start_t = t + start_dt_us * 1e-6 if kind == CommandKind.FORMATION_START else None
         return Command(
             t=t, command_id=command_id, kind=CommandKind(kind), target=target,
-            speed_mps=speed, start_positions_ned=starts or None, sender=sender, seq=seq,
+            speed_mps=speed, start_positions_ned=starts or None, start_t=start_t,
+            sender=sender, seq=seq,
         )  # fmt: skip
 
     def _parse_ack(self, data: bytes, sender: int, seq: int, t: float) -> Ack:
@@ -510,28 +590,58 @@ class SwarmCodec:
             sender=sender, seq=seq,
         )  # fmt: skip
 
-    def _check_fresh(self, sender: int, seq: int, t_send: float, now: float) -> None:
+    def _check_fresh(self, sender: int, kind: int, seq: int, t_us: int, now: float) -> None:
+        stamp = (t_us, seq)
         session = self._sessions.get(sender)
+        self.restored_session = self.older_session_start = False
         if session is None or now - session.last_accept >= self.resync_after_s:
             estimator = MinOffsetEstimator(self._offset_window_s)
-            estimator.update(t_send, now)
-            self._sessions[sender] = _PeerSession(seq, now, estimator)
+            estimator.update(t_us * 1e-6, now)
+            older = False
+            if session is not None:
+                session.previous = None  # remember one generation only
+                newest = session.newest.get(kind)
+                older = newest is not None and stamp <= newest
+            self.older_session_start = older
+            if older:
+                self.older_session_starts[sender] += 1
+            self._sessions[sender] = _PeerSession({kind: stamp}, now, now, estimator, session)
             self.session_starts[sender] += 1
             self.new_session = True
             return
         self.new_session = False
-        if seq <= session.last_seq:
-            raise ReplayError(f"sender {sender}: sequence {seq} after {session.last_seq}")
-        offset = session.offset.offset
-        assert offset is not None  # a session always holds its first observation
-        lateness = now - t_send - offset
-        if lateness > self.replay_window_s:
-            raise StaleError(f"sender {sender}: message {lateness:.3f} s late")
-        if lateness < -self.replay_window_s:
-            raise FutureError(f"sender {sender}: message {-lateness:.3f} s early")
-        session.offset.update(t_send, now)
-        session.last_seq = seq
-        session.last_accept = now
+        try:
+            session.admit(sender, kind, stamp, now, self.replay_window_s)
+        except MessageError:
+            previous = session.previous
+            if previous is None or not self._continues(previous, session, kind, stamp, now):
+                raise
+            # The sender is still on the clock of the session before: the session start was a
+            # replayed (or long-delayed) message. Go back to that session; drop this one.
+            for k, newest in session.newest.items():  # nothing accepted here is taken again
+                old = previous.newest.get(k)
+                if old is None or newest > old:
+                    previous.newest[k] = newest
+            previous.admit(sender, kind, stamp, now, self.replay_window_s)
+            self._sessions[sender] = previous
+            self.session_restores[sender] += 1
+            self.restored_session = True
+
+    def _continues(
+        self, previous: _PeerSession, current: _PeerSession, kind: int, stamp: tuple[int, int],
+        now: float,
+    ) -> bool:  # fmt: skip
+        """Whether a message the current session refused belongs to the previous session's
+        sender clock and was sent after the current session started: newer than anything either
+        session accepted (per kind), fresh under the previous clock offset, and mapped by that
+        offset to a time after the current session's first message was received."""
+        for newest in (previous.newest.get(kind), current.newest.get(kind)):
+            if newest is not None and stamp <= newest:
+                return False
+        offset = previous.offset.offset
+        assert offset is not None
+        mapped = stamp[0] * 1e-6 + offset
+        return abs(now - mapped) <= self.replay_window_s and mapped >= current.started
 
     # ------------------------------------------------------------------ peer state
 

@@ -9,7 +9,7 @@ It signs and sends our messages, and for every received one: decodes and verifie
   (``offset_hat``: the codec's sliding-minimum estimate of ``t_recv - t_send``, see
   :mod:`swarmd.comms.clock_offset`). Positions stay in the sender's own local NED frame.
 * an operator ``Command`` addressed to us (or to all) goes to ``on_command`` if given, else to the
-  :attr:`commands` queue;
+  :attr:`commands` queue, its formation ``start_t`` mapped onto our clock the same way;
 * on the operator's link, a drone's ``Ack`` goes to ``on_ack`` if given, else to :attr:`acks`
   (drones ignore each other's acks).
 
@@ -19,6 +19,7 @@ A callback that raises is logged and counted (``callback_errors``); the link kee
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 from collections import Counter
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
@@ -186,17 +187,31 @@ class SwarmLink:
         sender = message.sender
         assert sender is not None  # decoded messages always carry their sender
         if self.codec.new_session:
-            log.info(
+            (log.warning if self.codec.older_session_start else log.info)(
                 "swarm peer session started",
+                older_than_last_session=self.codec.older_session_start,
                 sender=sender,
                 seq=message.seq,
                 sessions=self.codec.session_starts[sender],
                 clock_offset_s=self.codec.clock_offset(sender),
             )
+        elif self.codec.restored_session:
+            log.warning(
+                "swarm peer session restored: its last session start was a replayed or "
+                "long-delayed message",
+                sender=sender,
+                seq=message.seq,
+                restores=self.codec.session_restores[sender],
+            )
         if isinstance(message, StateMessage):
             self._on_state(message, t_recv)
         elif isinstance(message, Command):
             if message.target in (self.codec.self_index, ALL_DRONES):
+                if message.start_t is not None:  # the formation's time zero, on our clock
+                    offset = self.codec.clock_offset(OPERATOR)
+                    assert offset is not None  # the codec just accepted the operator's message
+                    start_t = message.start_t + offset - self.min_latency_s
+                    message = dataclasses.replace(message, start_t=start_t)
                 self._deliver(self.commands, message, self._on_command, "command")
         elif self.codec.is_operator:  # acks are addressed to the operator; drones ignore them
             self._deliver(self.acks, message, self._on_ack, "ack")

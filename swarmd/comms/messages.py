@@ -103,7 +103,10 @@ class Command:
     ``speed_mps`` is the formation speed for ``FORMATION_START`` (0 elsewhere).
     ``start_positions_ned`` (``FORMATION_START``): every drone's position in the common NED frame
     when the operator started the formation, row ``i`` = drone ``i``; all drones build the same
-    reference from it (1 cm resolution on the wire).
+    reference from it (1 cm resolution on the wire). ``start_t`` (``FORMATION_START``): the
+    reference's time zero, on the sender's clock like ``t`` (1 us on the wire, relative to
+    ``t``); the receiving link maps it onto its own clock, so every drone starts the reference at
+    the same instant, whichever of the operator's re-sends reached it. ``None``: at ``t``.
     """
 
     t: float
@@ -112,6 +115,7 @@ class Command:
     target: int = ALL_DRONES
     speed_mps: float = 0.0
     start_positions_ned: tuple[tuple[float, float, float], ...] | None = None
+    start_t: float | None = None
     sender: int | None = None
     seq: int | None = None
 

@@ -4,6 +4,8 @@ The swarm link is lossy (UWB frames drop), so :func:`command_and_collect` re-sen
 every ``retry_s`` -- same ``command_id``, new sequence number -- until each addressed drone has
 acked or ``timeout_s`` passed. Drones must therefore treat a repeated ``command_id`` as the same
 command and just ack it again (:class:`CommandDeduplicator` does the bookkeeping on the drone).
+A formation start carries one start time for all its copies, ``start_lead_s`` after the first:
+a drone that only heard a later copy still starts the reference when the others do.
 """
 
 from __future__ import annotations
@@ -14,6 +16,10 @@ from collections import OrderedDict
 
 from swarmd.comms.link import SwarmLink
 from swarmd.comms.messages import ALL_DRONES, Ack, Command, CommandKind
+
+FORMATION_START_LEAD_S = 0.5
+"""A formation starts this long after its first copy is sent: two re-sends (``retry_s``) reach
+a drone that missed the first before the reference moves."""
 
 
 async def command_and_collect(
@@ -26,6 +32,7 @@ async def command_and_collect(
     start_positions_ned: tuple[tuple[float, float, float], ...] | None = None,
     timeout_s: float = 2.0,
     retry_s: float = 0.2,
+    start_lead_s: float = FORMATION_START_LEAD_S,
 ) -> dict[int, Ack]:
     """Send the command and return the acks received by the deadline, per drone index.
 
@@ -36,6 +43,7 @@ async def command_and_collect(
     expected = set(range(link.codec.n_drones)) if target == ALL_DRONES else {target}
     acks: dict[int, Ack] = {}
     deadline = clock.now() + timeout_s
+    start_t = clock.now() + start_lead_s if kind == CommandKind.FORMATION_START else None
 
     async def collect() -> None:
         while not expected <= acks.keys():
@@ -55,6 +63,7 @@ async def command_and_collect(
                     target=target,
                     speed_mps=speed_mps,
                     start_positions_ned=start_positions_ned,
+                    start_t=start_t,
                 )
             )
             wake = min(deadline, clock.now() + retry_s)

@@ -146,6 +146,7 @@ class CommandInbox:
             _KIND_TO_COMMAND[cmd.kind],
             speed_mps=speed,
             start_positions_ned=None if starts is None else np.asarray(starts, dtype=np.float64),
+            start_t=cmd.start_t,
         )
         _put(self.state.commands, req)
 

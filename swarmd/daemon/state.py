@@ -116,6 +116,7 @@ class OperatorRequest:
     command: str
     speed_mps: float | None = None
     start_positions_ned: NDArray[np.float64] | None = None  # (N, 3) common frame
+    start_t: float | None = None  # formation: the reference's time zero, our clock (None: now)
 
 
 @dataclass(frozen=True, slots=True)
