@@ -8,7 +8,8 @@
 
 Hold and take-off use the same law with the formation term off (zero weights), so speed,
 acceleration, geofence and separation shaping apply in every phase. Nothing is published in
-other phases or without fresh own VIO: the flight task then holds on its own.
+other phases or without usable own VIO (:func:`swarmd.runtime.state.usable_vio`: fresh, not
+``LOST``, finite): the flight task then holds on its own.
 """
 
 from __future__ import annotations
@@ -27,6 +28,7 @@ from swarmd.daemon.flight_task import InternalEvent
 from swarmd.daemon.state import DroneState, FormationOrder
 from swarmd.flight.phases import Event
 from swarmd.runtime.clock import ticks
+from swarmd.runtime.state import usable_vio
 from swarmd.runtime.supervisor import TaskContext
 
 log = structlog.get_logger(__name__)
@@ -74,7 +76,8 @@ class ControllerTask:
 
     def step(self, now: float) -> None:
         phase = self.state.phase.value()
-        vio = self.state.vio.fresh(now, self.cfg.safety.vio_timeout_s)
+        # usable, not merely fresh: a tracker that lost tracking keeps streaming LOST samples
+        vio = usable_vio(self.state.vio, now, self.cfg.safety.vio_timeout_s)
         frame = self.state.frame.value()
         if phase is None or vio is None or frame is None:
             return

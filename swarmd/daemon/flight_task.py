@@ -7,28 +7,39 @@ Every ``1 / setpoint_rate_hz`` seconds it
    (in formation) and the PX4 link -- against the ``SafetyConfig`` timeouts; a stale input is
    a fault and sends the machine into its failsafe;
 3. acts on the phase: arm and stream setpoints before requesting OFFBOARD (PX4 >= 1.16 wants
-   > 1 s of stream), hand landing to PX4's AUTO.LAND, detect lift-off and touch-down;
+   > 1 s of stream), hand landing to PX4's AUTO.LAND (``land()`` is sent once on entering
+   ``landing``, and touch-down only counts after it), detect lift-off and touch-down;
 4. sends PX4 the setpoint: the controller's in normal flight, its own position hold in
    failsafe -- so a stalled controller or estimator can never freeze a stale command in PX4
    (MAVSDK re-sends the last setpoint by itself, which would otherwise hide the stall).
 
-Own VIO goes to PX4 as external-vision odometry on the same tick.
+The failsafe never arms and never requests OFFBOARD: with PX4 in OFFBOARD it brakes at
+``brake_fraction * max_accel_mps2`` (commanded velocity ramped, feed-forward of the ramp, the
+vehicle's demand ``a_ff + (v_sp - v) / tau`` kept within ``max_accel_mps2``) on the last
+commanded yaw, then holds the position where it stopped (zero velocity without usable VIO);
+with PX4 not in OFFBOARD (a failsafe before or while it was being entered) it lands, or is
+landed at once when disarmed on the ground. The hold state is reset on every phase change.
+
+"Own VIO" is always :func:`swarmd.runtime.state.usable_vio`: fresh, not ``LOST``, finite.
+Usable own VIO goes to PX4 as external-vision odometry on the same tick.
 """
 
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import Awaitable
 from dataclasses import dataclass
 
 import numpy as np
 import structlog
 from numpy.typing import NDArray
+from pydantic import ValidationError
 
 from swarmd.config import SwarmConfig
 from swarmd.control.config import FormationConfig, SafetyConfig
 from swarmd.control.formation import FormationError, FormationReference
-from swarmd.daemon.ports import AutopilotError, AutopilotPort
+from swarmd.daemon.ports import AutopilotError, AutopilotPort, AutopilotStatus
 from swarmd.daemon.state import (
     DroneState,
     FormationOrder,
@@ -39,11 +50,18 @@ from swarmd.daemon.state import (
 from swarmd.flight.phases import OFFBOARD, Command, Event, Phase, PhaseMachine
 from swarmd.runtime.clock import Clock, MonotonicClock, ticks, wait_for
 from swarmd.runtime.datums import Setpoint, VioSample
+from swarmd.runtime.state import usable_vio, vio_problem
 from swarmd.runtime.supervisor import TaskContext
 
 log = structlog.get_logger(__name__)
 
 _COMMANDS = {c.value: c for c in Command}
+#: A refused or unanswered ``land()`` is retried this often (not every tick: each try may wait
+#: ``command_timeout_s``).
+LAND_RETRY_S = 1.0
+#: A formation whose start time (the operator's, on our clock) is further than this from now is
+#: refused: a clock offset gone wrong, not a command to act on.
+FORMATION_START_MAX_S = 10.0
 
 
 @dataclass
@@ -65,6 +83,43 @@ def hold_velocity_ned(
     vmax = 0.5 * safety.max_speed_mps
     n = float(np.linalg.norm(v))
     return v * (vmax / n) if n > vmax else v
+
+
+def _clip_norm(v: NDArray[np.float64], limit: float) -> NDArray[np.float64]:
+    n = float(np.linalg.norm(v))
+    return v * (limit / n) if n > limit else v
+
+
+def hold_ramp_step(
+    v_cmd: NDArray[np.float64],
+    target: NDArray[np.float64],
+    dt: float,
+    a_ramp: float,
+    safety: SafetyConfig,
+    tau: float,
+    vel_meas: NDArray[np.float64] | None = None,
+) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """One tick of the failsafe hold's velocity ramp: ``(v_sp, a_ff)`` (NED).
+
+    The commanded velocity moves from ``v_cmd`` towards ``target`` by at most ``a_ramp dt``,
+    with the ramp's acceleration as feed-forward; the speed is clamped to ``max_speed_mps`` and
+    the feed-forward to ``max_accel_mps2``. With a measured velocity ``vel_meas``, the correction
+    ``v_sp - vel_meas`` is shortened until what the vehicle flies, ``a_ff + (v_sp - v) / tau``,
+    is within ``max_accel_mps2`` (as in :mod:`swarmd.control.law`, step 3).
+    """
+    dv = _clip_norm(np.asarray(target, dtype=np.float64) - v_cmd, a_ramp * dt)
+    v_sp = _clip_norm(v_cmd + dv, safety.max_speed_mps)
+    a_ff = _clip_norm((v_sp - v_cmd) / dt, safety.max_accel_mps2)
+    if vel_meas is not None:
+        a_max = safety.max_accel_mps2
+        g = (v_sp - vel_meas) / tau
+        if float(np.linalg.norm(a_ff + g)) > a_max:
+            # largest scale in [0, 1] with |a_ff + scale g| <= a_max
+            aa, ad, dd = float(a_ff @ a_ff), float(a_ff @ g), float(g @ g)
+            disc = math.sqrt(max(ad * ad - dd * (aa - a_max * a_max), 0.0))
+            scale = min(max((-ad + disc) / max(dd, 1e-300), 0.0), 1.0)
+            v_sp = vel_meas + scale * (v_sp - vel_meas)
+    return v_sp, a_ff
 
 
 class FlightTask:
@@ -91,7 +146,13 @@ class FlightTask:
         self._stream_since: float | None = None
         self._offboard_requested = False
         self._offboard_seen = False
-        self._hold_ned: np.ndarray | None = None
+        self._hold_ned: NDArray[np.float64] | None = None  # failsafe hold point, common NED
+        self._hold_vel: NDArray[np.float64] | None = None  # hold ramp: last commanded velocity
+        self._last_vel: NDArray[np.float64] | None = None  # velocity of the last setpoint sent
+        self._yaw_rad = math.radians(cfg.control.yaw_deg)  # last commanded yaw
+        self._acted_phase: Phase | None = None
+        self._land_sent_at: float | None = None
+        self._land_retry_at = -math.inf
         self._takeoff_target_z: float | None = None
         self.formation: FormationOrder | None = None
         self._last_reason = "start"
@@ -186,7 +247,7 @@ class FlightTask:
                 self._publish_phase(now)
 
     async def _step(self, now: float) -> None:
-        vio = self.state.vio.fresh(now, self.safety.vio_timeout_s)
+        vio = usable_vio(self.state.vio, now, self.safety.vio_timeout_s)
         if self.phase == Phase.IDLE and vio is not None and self.autopilot.status().connected:
             self.machine.event(Event.START_INIT, now, "VIO and PX4 up")
         while not self.events.empty():
@@ -212,7 +273,8 @@ class FlightTask:
             await self._ack(req, now, False, refused.reason, "bad_phase")
             return
         if cmd == Command.TAKEOFF:
-            problems = [] if vio is not None else ["own VIO is stale"]
+            problem = vio_problem(self.state.vio.value(), now, self.safety.vio_timeout_s)
+            problems = [] if vio is not None else [f"own VIO is {problem or 'not usable'}"]
             try:
                 problems += await self.autopilot.preflight_problems()
             except AutopilotError as exc:
@@ -230,7 +292,7 @@ class FlightTask:
                 return
             try:
                 order = self._formation_order(req, now)
-            except FormationError as exc:
+            except (FormationError, ValidationError) as exc:
                 await self._ack(req, now, False, str(exc), "bad_argument")
                 return
         verdict = self.machine.command(cmd, now)
@@ -239,7 +301,9 @@ class FlightTask:
         await self._ack(req, now, verdict.accepted, verdict.reason)
 
     def _formation_order(self, req: OperatorRequest, now: float) -> FormationOrder:
-        """The reference for a formation start, from the swarm start positions in ``req``."""
+        """The reference for a formation start, from the swarm start positions in ``req``; its
+        time zero is the operator's start time on our clock (``req.start_t``), so every drone runs
+        the same reference clock whichever re-send reached it (``now`` without one)."""
         if req.start_positions_ned is None:
             raise FormationError("formation start needs the swarm's start positions")
         starts = np.asarray(req.start_positions_ned, dtype=np.float64)
@@ -258,9 +322,16 @@ class FlightTask:
                 f"{speed} m/s on a {f.size_m} m circle needs {speed**2 / f.size_m:.2f} m/s^2, "
                 f"above formation.accel_max_mps2 {f.accel_max_mps2}"
             )
-        formation = FormationConfig.model_validate({**f.model_dump(), "speed_mps": speed})
+        try:
+            formation = FormationConfig.model_validate({**f.model_dump(), "speed_mps": speed})
+        except ValidationError as exc:
+            bad = "; ".join(f"{'.'.join(map(str, e['loc']))}: {e['msg']}" for e in exc.errors())
+            raise FormationError(f"formation at {speed} m/s is not valid: {bad}") from exc
         reference = FormationReference(formation, starts)
-        return FormationOrder(now, reference, speed)
+        t0 = now if req.start_t is None else req.start_t
+        if not math.isfinite(t0) or abs(t0 - now) > FORMATION_START_MAX_S:
+            raise FormationError(f"formation start {t0 - now:+.2f} s from now")
+        return FormationOrder(t0, reference, speed)
 
     def _neighbours_check(self, now: float) -> None:
         """In formation, a neighbour in failsafe, landing, or silent stops the formation: every
@@ -285,7 +356,8 @@ class FlightTask:
             return
         status = self.autopilot.status()
         if vio is None:
-            self._fault(now, f"own VIO stale ({self.state.vio.age(now):.2f} s)")
+            problem = vio_problem(self.state.vio.value(), now, self.safety.vio_timeout_s)
+            self._fault(now, f"own VIO {problem or 'not usable'}")
         elif not status.connected:
             self._fault(now, "PX4 link lost")
         elif (
@@ -304,18 +376,22 @@ class FlightTask:
         status = self.autopilot.status()
         if vio is not None and status.connected and self.cfg.vio.backend != "px4":
             await self._safe(self.autopilot.send_odometry(vio))  # px4 backend: PX4's own odometry
+        if self.phase != self._acted_phase:  # a new phase starts with no hold and no land sent
+            self._acted_phase = self.phase
+            self._hold_ned = None
+            self._hold_vel = None
+            self._land_sent_at = None
+            self._land_retry_at = -math.inf
         if self.phase == Phase.LANDING:
-            if (status.landed and not status.armed) or (status.landed and not status.in_air):
-                self.machine.event(Event.LANDED, now, "PX4 reports landed")
-            elif self._offboard_requested:
-                self._offboard_requested = False
-                self._stream_since = None
-                await self._safe(self.autopilot.land())
+            self._stream_since = None
+            self._offboard_requested = False
+            await self._land(now, status)
             return
         if self.phase not in OFFBOARD:
             self._stream_since = None
             self._offboard_requested = False
             self._offboard_seen = False
+            self._last_vel = None
             return
         if status.offboard:
             self._offboard_seen = True
@@ -328,13 +404,15 @@ class FlightTask:
             )
             log.error("flight.px4_took_over", mode=status.mode)
             return
+        if self.phase == Phase.FAILSAFE:
+            await self._failsafe(now, vio, status)
+            return
         if self._stream_since is None:
             if not status.armed and not await self._safe(self.autopilot.arm()):
                 self.machine.event(Event.LANDED, now, "arming refused by PX4")
                 return
             self._stream_since = now
-        sp = self._setpoint(now, vio)
-        await self._safe(self.autopilot.send_setpoint(sp))
+        await self._send(self._setpoint(now, vio))
         if (
             not self._offboard_requested
             and now - self._stream_since >= self.cfg.flight.offboard_stream_before_s
@@ -348,26 +426,86 @@ class FlightTask:
             if abs(float(self._to_common(vio.pos_ned)[2]) - z_target) < 0.1:
                 self.machine.event(Event.AIRBORNE, now, "reached take-off altitude")
 
+    async def _failsafe(self, now: float, vio: VioSample | None, status: AutopilotStatus) -> None:
+        """Failsafe: hold if PX4 flies our setpoints, else land; never arm, never ask OFFBOARD."""
+        if status.offboard or self._offboard_requested:  # requested: accepted, report may lag
+            await self._send(self._setpoint(now, vio))
+            return
+        if not status.armed and status.landed:
+            reason = "failsafe before OFFBOARD: disarmed on the ground"
+            self.machine.event(Event.LANDED, now, reason)
+        else:
+            reason = f"failsafe before OFFBOARD (PX4 in {status.mode}): landing"
+            self.machine.event(Event.FAILSAFE_LAND, now, reason)
+        log.warning("flight.failsafe_without_offboard", reason=reason, armed=status.armed)
+
+    async def _land(self, now: float, status: AutopilotStatus) -> None:
+        """Landing: ``land()`` once on entering (retried if refused), touch-down only after it."""
+        if self._land_sent_at is None:
+            if now >= self._land_retry_at:
+                if await self._safe(self.autopilot.land()):
+                    self._land_sent_at = now
+                    return  # touch-down is judged on a status read after the command
+                self._land_retry_at = now + LAND_RETRY_S
+            if status.landed and not status.armed:  # land refused, but nothing is spinning
+                self.machine.event(Event.LANDED, now, "PX4 reports landed and disarmed")
+            return
+        if now > self._land_sent_at and status.landed and (not status.armed or not status.in_air):
+            self.machine.event(Event.LANDED, now, "PX4 reports landed")
+
+    async def _send(self, sp: Setpoint) -> None:
+        """Send a setpoint to PX4 (never a non-finite one) and remember its velocity and yaw."""
+        if not (
+            np.isfinite(sp.vel_ned).all()
+            and np.isfinite(sp.acc_ned).all()
+            and math.isfinite(sp.yaw_rad)
+        ):
+            log.error("flight.setpoint_not_finite", source=sp.source, phase=self.phase.value)
+            sp = Setpoint(sp.t, "flight.hold", np.zeros(3), np.zeros(3), self._yaw_rad)
+        self._last_vel = np.array(sp.vel_ned, dtype=np.float64)
+        self._yaw_rad = float(sp.yaw_rad)
+        await self._safe(self.autopilot.send_setpoint(sp))
+
     def _setpoint(self, now: float, vio: VioSample | None) -> Setpoint:
-        """The controller's setpoint, or in failsafe (or without one) a position hold."""
+        """The controller's setpoint, or in failsafe (or without one) a braking position hold.
+
+        The hold ramps the commanded velocity from the last one sent towards zero at
+        ``brake_fraction * max_accel_mps2``; once stopped (and with usable VIO) it holds the
+        position where it stopped; without usable VIO it holds zero velocity. The hold point
+        is finite by construction and is only ever set from usable VIO.
+        """
         if self.phase != Phase.FAILSAFE:
             sp = self.state.setpoint.fresh(now, self.safety.setpoint_timeout_s)
             if sp is not None:
                 self._hold_ned = None
+                self._hold_vel = None
                 return sp
-        yaw = 0.0
-        if vio is None:
-            return Setpoint(now, "flight.hold", np.zeros(3), np.zeros(3), yaw)
-        pos = self._to_common(vio.pos_ned)
-        if self._hold_ned is None:
-            self._hold_ned = pos.copy()
-        return Setpoint(
-            now,
-            "flight.hold",
-            hold_velocity_ned(pos, self._hold_ned, self.safety),
-            np.zeros(3),
-            yaw,
+        dt = 1.0 / self.cfg.flight.setpoint_rate_hz
+        a_ramp = self.cfg.control.brake_fraction * self.safety.max_accel_mps2
+        if self._hold_vel is None:
+            last = self._last_vel
+            self._hold_vel = last.copy() if last is not None else np.zeros(3)
+        v_cmd = self._hold_vel
+        target = np.zeros(3)
+        vel_meas: NDArray[np.float64] | None = None
+        if vio is not None:
+            pos = self._to_common(vio.pos_ned)
+            vel_meas = np.asarray(vio.vel_ned, dtype=np.float64)
+            if (
+                self._hold_ned is None
+                and float(np.linalg.norm(v_cmd)) <= a_ramp * dt
+                and np.isfinite(pos).all()
+            ):
+                self._hold_ned = np.array(pos, dtype=np.float64)  # stopped: hold here
+            if self._hold_ned is not None and np.isfinite(pos).all():
+                target = hold_velocity_ned(pos, self._hold_ned, self.safety)
+        v_sp, a_ff = hold_ramp_step(
+            v_cmd, target, dt, a_ramp, self.safety, self.cfg.control.vehicle_tau_s, vel_meas
         )
+        if not (np.isfinite(v_sp).all() and np.isfinite(a_ff).all()):
+            v_sp, a_ff = np.zeros(3), np.zeros(3)
+        self._hold_vel = v_sp
+        return Setpoint(now, "flight.hold", v_sp, a_ff, self._yaw_rad)
 
     async def _safe(self, request: Awaitable[None]) -> bool:
         """Await an autopilot request under the command deadline; refusals are logged, not raised."""
@@ -382,6 +520,8 @@ class FlightTask:
 
     async def _on_stop(self, now: float) -> None:
         """Daemon shutdown: airborne drones are told to land (PX4 keeps flying the landing)."""
-        if self.phase.airborne and self.phase != Phase.LANDING:
+        if self.phase.airborne and not (
+            self.phase == Phase.LANDING and self._land_sent_at is not None
+        ):
             log.warning("flight.stop_while_airborne", phase=self.phase.value)
             await self._safe(self.autopilot.land())

@@ -11,6 +11,8 @@
     {taking_off, hold, formation} --land--> landing --landed--> landed --takeoff--> taking_off
     {taking_off, hold, formation} --hold--> hold
     {taking_off, hold, formation} --fault--> failsafe --(hold_before_land_s)--> landing
+    failsafe --failsafe_land--> landing   (PX4 never flew our setpoints: not in OFFBOARD)
+    failsafe --landed--> landed           (failsafe before arming: nothing to land)
     initializing --init_failed--> idle
 
 Operator commands (:meth:`PhaseMachine.command`) are accepted or refused with a reason; internal
@@ -63,6 +65,7 @@ class Event(enum.Enum):
     FORMATION_DONE = "formation_done"
     NEIGHBOUR_FAULT = "neighbour_fault"
     AUTOPILOT_TOOK_OVER = "autopilot_took_over"
+    FAILSAFE_LAND = "failsafe_land"
     LANDED = "landed"
     FAULT = "fault"
 
@@ -109,6 +112,7 @@ _EVENT_RULES: dict[Event, tuple[frozenset[Phase], Phase]] = {
         frozenset({Phase.TAKING_OFF, Phase.HOLD, Phase.FORMATION, Phase.FAILSAFE}),
         Phase.LANDING,
     ),
+    Event.FAILSAFE_LAND: (frozenset({Phase.FAILSAFE}), Phase.LANDING),
     Event.LANDED: (frozenset({Phase.LANDING, Phase.TAKING_OFF, Phase.FAILSAFE}), Phase.LANDED),
 }
 

@@ -15,6 +15,10 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Generic, Protocol, TypeVar
 
+import numpy as np
+
+from swarmd.runtime.datums import VioSample, VioStatus
+
 
 class StampedDatum(Protocol):
     """Anything a topic carries: stamped with the daemon-clock time it refers to, and its source."""
@@ -101,3 +105,34 @@ class Topic(Generic[T]):
             self._waiters.append(fut)
             await fut
         return self._snap
+
+
+def vio_problem(sample: VioSample | None, now: float, max_age_s: float) -> str | None:
+    """Why ``sample`` is not usable own VIO at ``now``, or ``None`` if it is.
+
+    Usable means: at most ``max_age_s`` old, status not ``LOST`` (the monitor still publishes
+    unusable readings, marked ``LOST``), and finite position, velocity and attitude. Anything
+    that flies on own VIO (the flight watchdog, the controller) must go through this, never
+    through a bare :meth:`Topic.fresh`: a tracker that keeps streaming after losing tracking
+    is fresh but not usable.
+    """
+    if sample is None:
+        return "stale (inf s)"
+    age = now - sample.t
+    if age > max_age_s:
+        return f"stale ({age:.2f} s)"
+    if sample.status is VioStatus.LOST:
+        return "lost (tracking failed)"
+    if not (
+        np.isfinite(np.asarray(sample.pos_ned, dtype=np.float64)).all()
+        and np.isfinite(np.asarray(sample.vel_ned, dtype=np.float64)).all()
+        and math.isfinite(sample.roll_rad + sample.pitch_rad + sample.yaw_rad)
+    ):
+        return "not finite"
+    return None
+
+
+def usable_vio(topic: Topic[VioSample], now: float, max_age_s: float) -> VioSample | None:
+    """The latest own VIO sample if it is usable at ``now`` (see :func:`vio_problem`), else ``None``."""
+    sample = topic.value()
+    return sample if vio_problem(sample, now, max_age_s) is None else None
