@@ -92,6 +92,7 @@ def test_radio_loss_100_stops_the_formation() -> None:
     ("name", "drone", "why"),
     [
         ("own_vio_lost", 3, "own VIO stale"),
+        ("own_vio_tracking_lost", 3, "own VIO lost"),
         ("estimator_diverges", 1, "estimate diverged"),
         ("px4_link_lost", 2, "PX4 link lost"),
     ],

@@ -121,6 +121,8 @@ class Fault:
                 world.vio[i].jump(np.array([self.magnitude, 0.0, 0.0]))
             elif k == "own_vio_lost" and d is not None:
                 d.vio.blackout_until = math.inf if on else -math.inf
+            elif k == "own_vio_tracking_lost" and d is not None:
+                d.vio.tracking_lost = on
             elif k == "px4_link_lost" and d is not None:
                 d.autopilot.connected = not on
             elif k == "daemon_killed" and on:
@@ -184,6 +186,10 @@ MATRIX: dict[str, tuple[Fault, str]] = {
     "own_vio_lost": (
         Fault("own_vio_lost", (3,)),
         "drone 3: failsafe hold, then land; the others hold (neighbour in failsafe)",
+    ),
+    "own_vio_tracking_lost": (
+        Fault("own_vio_tracking_lost", (3,)),
+        "drone 3's VIO keeps streaming, confidence 0, pose frozen: failsafe hold, then land",
     ),
     "estimator_diverges": (
         Fault("estimator_diverges", (1,), for_s=2.5),

@@ -7,6 +7,7 @@ the flight ones.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import math
 import time
@@ -39,22 +40,31 @@ class SimVio:
 
     Readings go through the same :class:`~swarmd.vio.monitor.VioMonitor` as the real backends,
     so a simulated jump is flagged (RESET, ``reset_count``) exactly as a T265's would be.
-    ``blackout_until`` stops the samples (fault injection: VIO lost).
+    Fault injection: ``blackout_until`` stops the samples (VIO silent); ``tracking_lost`` keeps
+    them coming at the rate with confidence 0 and the pose frozen where tracking failed, as a
+    T265 does when it loses tracking (the monitor marks them ``LOST``).
     """
 
     def __init__(self, world: World, i: int, clock: Clock) -> None:
         self.world, self.i, self.clock = world, i, clock
         self.blackout_until = -math.inf
+        self.tracking_lost = False
         self.monitor = monitor_from_config(world.cfg.vio, "sim.vio")
 
     async def samples(self) -> AsyncIterator[VioSample]:
         model = self.world.vio[self.i]
+        frozen: OdometryReading | None = None
         async for now in ticks(self.clock, 1.0 / self.world.cfg.sim.vio_rate_hz):
             if model.lost or now < self.blackout_until:
                 continue
             s = self.world.state(self.i)
             pos, vel = model.sample(now, s.pos_ned, s.vel_ned)
             reading = OdometryReading(now, pos, vel, s.roll_rad, s.pitch_rad, s.yaw_rad, 1.0)
+            if self.tracking_lost:
+                frozen = frozen or reading
+                reading = dataclasses.replace(frozen, t=now, confidence=0.0)
+            else:
+                frozen = None
             sample = self.monitor.update(reading)
             if sample is not None:
                 yield sample
