@@ -460,3 +460,32 @@ async def test_formation_runs_from_the_operator_start_time(cfg: SwarmConfig) -> 
         assert order is not None and order.t0 == start
     finally:
         await _close(rig)
+
+
+async def test_waiting_for_a_slow_px4_is_not_a_stall(cfg: SwarmConfig) -> None:
+    """PX4 answering 6 s after start (within connect_timeout_s 10 s): the flight task beats
+    meanwhile, so the supervisor sees no stall and the systemd watchdog keeps being pinged."""
+    clock = VirtualClock()
+    state = DroneState(0, cfg.n_drones)
+    autopilot = SimAutopilot(VehicleModel(start_ned=(0.0, 0.0, 0.0)), clock)
+    fast_connect = autopilot.connect
+
+    async def slow_connect() -> None:
+        await clock.sleep(6.0)
+        await fast_connect()
+
+    autopilot.connect = slow_connect  # type: ignore[method-assign]
+    flight = FlightTask(cfg, state, autopilot, asyncio.Queue())
+    faults = []
+    sup = Supervisor(clock, on_fault=faults.append)
+    sup.add(TaskSpec("flight", flight.run, stall_timeout_s=2.0, watchdog=True))
+    runner = asyncio.create_task(sup.run())
+    ok = []
+    for _ in range(80):
+        await clock.advance(0.1)
+        ok.append(sup.watchdog_ok)
+    assert faults == [] and all(ok)
+    assert state.phase.value() is not None  # connected after 6 s and publishing its phase
+    sup.request_stop()
+    await clock.advance(1.0)
+    assert await runner == 0

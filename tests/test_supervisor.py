@@ -83,6 +83,100 @@ async def test_stalled_task_is_a_fault_and_blocks_health() -> None:
     assert await runner == 0
 
 
+async def test_a_stuck_task_is_cancelled_and_restarted_and_only_watchdog_tasks_hold_the_ping() -> (
+    None
+):
+    clock = VirtualClock()
+    faults: list[Fault] = []
+    runs = {"stuck": 0, "flight": 0}
+
+    def stuck_once(name: str) -> TaskFactory:
+        async def run(ctx: TaskContext) -> None:
+            runs[name] += 1
+            ctx.beat()
+            if runs[name] == 1:
+                await asyncio.Event().wait()  # hung on an await, forever
+            while not ctx.stopping.is_set():
+                ctx.beat()
+                await ctx.clock.sleep(0.1)
+
+        return run
+
+    sup = Supervisor(clock, on_fault=faults.append, restart_backoff_s=(0.2, 0.2))
+    sup.add(TaskSpec("stuck", stuck_once("stuck"), stall_timeout_s=0.5))
+    sup.add(TaskSpec("flight", stuck_once("flight"), stall_timeout_s=0.5, watchdog=True))
+    runner = asyncio.create_task(sup.run())
+    await clock.run_until(0.8)
+    assert sup.state("stuck") == sup.state("flight") == TaskState.STALLED
+    assert not sup.watchdog_ok  # the flight path is stuck: systemd may restart us
+    await clock.run_until(2.0)  # cancelled past twice the limit, restarted after the backoff
+    assert runs == {"stuck": 2, "flight": 2}
+    assert sup.state("stuck") == sup.state("flight") == TaskState.RUNNING
+    assert sup.watchdog_ok and sup.healthy
+    msgs = [(f.task, f.kind, f.message) for f in faults]
+    assert ("stuck", "exception", "task was cancelled after stalling") in msgs
+    sup.request_stop()
+    await clock.advance(0.1)
+    assert await runner == 0
+
+
+async def test_a_stall_of_a_task_not_declared_watchdog_keeps_the_ping() -> None:
+    clock = VirtualClock()
+    sup = Supervisor(clock)
+
+    async def stuck(ctx: TaskContext) -> None:
+        ctx.beat()
+        await ctx.stopping.wait()
+
+    sup.add(TaskSpec("estimator", stuck, stall_timeout_s=0.5))
+    runner = asyncio.create_task(sup.run())
+    await clock.run_until(0.8)
+    assert sup.stalled and not sup.healthy
+    assert sup.watchdog_ok  # the flight layer's failsafe handles it, not a kill in the air
+    sup.request_stop()
+    await clock.advance(0.1)
+    assert await runner == 0
+
+
+async def test_a_task_cancelled_from_elsewhere_is_restarted_and_the_backoff_starts_over() -> None:
+    from swarmd.runtime.supervisor import RESET_BACKOFF_AFTER_S
+
+    clock = VirtualClock()
+    faults: list[Fault] = []
+    victim: list[asyncio.Task[None]] = []
+    runs = 0
+
+    async def worker(ctx: TaskContext) -> None:
+        nonlocal runs
+        runs += 1
+        task = asyncio.current_task()
+        assert task is not None
+        victim.append(task)
+        while not ctx.stopping.is_set():
+            await ctx.clock.sleep(0.1)
+
+    sup = Supervisor(clock, on_fault=faults.append, restart_backoff_s=(1.0, 30.0))
+    sup.add(TaskSpec("worker", worker))
+    runner = asyncio.create_task(sup.run())
+    await clock.run_until(0.5)
+    victim[-1].cancel()  # e.g. a future it awaited, cancelled by another task
+    await clock.run_until(1.0)
+    assert sup.state("worker") == TaskState.FAILED
+    assert faults[-1].message == "task was cancelled unexpectedly"
+    await clock.run_until(2.0)  # restarted after the first backoff (1 s)
+    assert runs == 2 and sup.state("worker") == TaskState.RUNNING
+    victim[-1].cancel()
+    await clock.run_until(5.0)  # second fault: backoff doubled to 2 s
+    assert runs == 3
+    await clock.run_until(5.0 + RESET_BACKOFF_AFTER_S + 1.0)  # a healthy run resets the backoff
+    victim[-1].cancel()
+    await clock.advance(1.5)  # back to the first backoff (1 s), not 4 s
+    assert runs == 4
+    sup.request_stop()
+    await clock.advance(0.1)
+    assert await runner == 0
+
+
 async def test_async_fault_hook_errors_do_not_kill_supervisor() -> None:
     clock = VirtualClock()
 

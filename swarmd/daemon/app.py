@@ -22,8 +22,9 @@ class Daemon:
     """One drone's daemon: tasks, supervisor, signals and systemd integration.
 
     ``extra_tasks`` lets callers (the flight wiring, the simulator, tests) add task specs; the
-    health task is always present: it pings the systemd watchdog only while no task is stalled
-    (a failed task is restarted by the supervisor; a stuck one is what systemd restarts us for),
+    health task is always present: it pings the systemd watchdog only while no task declared
+    ``watchdog`` (itself, the flight task) is stalled (a failed or stuck task is restarted by the
+    supervisor; a stuck flight path is what systemd restarts us for),
     and every ``CPU_REPORT_PERIOD_S`` logs ``daemon.cpu``: each task's share of one core over
     that period, in percent.
     """
@@ -48,7 +49,9 @@ class Daemon:
             self.clock, on_fault=self._on_fault, graceful_s=shutdown_grace_s
         )
         self.supervisor.add(
-            TaskSpec("health", self._health, stall_timeout_s=2.0, cancel_on_stop=True)
+            TaskSpec(
+                "health", self._health, stall_timeout_s=2.0, cancel_on_stop=True, watchdog=True
+            )
         )
         for spec in extra_tasks(self) if extra_tasks else []:
             self.supervisor.add(spec)
@@ -67,7 +70,7 @@ class Daemon:
             if ctx.stopping.is_set():
                 return
             ctx.beat()
-            if not self.supervisor.stalled:
+            if self.supervisor.watchdog_ok:
                 self.notifier.watchdog()
             if now - report_t >= CPU_REPORT_PERIOD_S:
                 cpu = self.supervisor.cpu_seconds()

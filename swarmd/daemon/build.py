@@ -157,6 +157,11 @@ class CommandInbox:
             self.answered.popitem(last=False)
 
 
+def stall_limit_s(period_s: float, floor_s: float) -> float:
+    """A periodic task's stall limit: three of its periods, and never under ``floor_s``."""
+    return max(floor_s, 3.0 * period_s)
+
+
 def prepare_kernels(n_drones: int) -> None:
     """Compile (or load from the disk cache) the numeric kernels a drone of a swarm of
     ``n_drones`` will run: seconds when cold, so never on the event loop in flight."""
@@ -311,7 +316,13 @@ def build_drone(
             rate_hz=cfg.vision.servo_rate_hz,
             unresponsive_s=cfg.vision.servo_unresponsive_s,
         )
-        vision_specs.append(TaskSpec("servo", servo_loop(rt.servo), stall_timeout_s=1.0))
+        vision_specs.append(
+            TaskSpec(
+                "servo",
+                servo_loop(rt.servo),
+                stall_timeout_s=stall_limit_s(1.0 / cfg.vision.servo_rate_hz, 1.0),
+            )
+        )
     if ports.camera is not None or ports.frame_source is not None:
         source = ports.frame_source if ports.frame_source is not None else PushFrameSource()
         rt.camera = camera_task_from_config(
@@ -343,21 +354,41 @@ def build_drone(
             if command_link is not None
             else []
         ),
-        TaskSpec("link.tx", link_tx, after=("vio",), stall_timeout_s=1.0, cancel_on_stop=True),
         TaskSpec(
-            "estimator", rt.estimator.run, after=("vio", "ranging", "link.rx"), stall_timeout_s=1.0
+            "link.tx",
+            link_tx,
+            after=("vio",),
+            stall_timeout_s=stall_limit_s(1.0 / cfg.comms.rate_hz, 1.0),
+            cancel_on_stop=True,
+        ),
+        TaskSpec(
+            "estimator",
+            rt.estimator.run,
+            after=("vio", "ranging", "link.rx"),
+            stall_timeout_s=stall_limit_s(1.0 / cfg.estimator.rate_hz, 1.0),
         ),
         TaskSpec(
             "planner",
             rt.planner.run,
             after=("estimator",),
-            stall_timeout_s=2.0,
+            stall_timeout_s=stall_limit_s(cfg.gap.replan_period_s, 2.0),
             cancel_on_stop=True,
         ),
         TaskSpec(
-            "controller", rt.controller.run, after=("estimator", "planner"), stall_timeout_s=1.0
+            "controller",
+            rt.controller.run,
+            after=("estimator", "planner"),
+            stall_timeout_s=stall_limit_s(1.0 / cfg.control.rate_hz, 1.0),
         ),
-        TaskSpec("flight", flight.run, after=("controller",), stall_timeout_s=2.0),
+        TaskSpec(
+            "flight",
+            flight.run,
+            after=("controller",),
+            # one tick may wait for PX4 up to command_timeout_s (arm, offboard, land)
+            stall_timeout_s=stall_limit_s(1.0 / cfg.flight.setpoint_rate_hz, 2.0)
+            + cfg.flight.command_timeout_s,
+            watchdog=True,
+        ),
         *vision_specs,
     ]
     return rt

@@ -122,6 +122,23 @@ def hold_ramp_step(
     return v_sp, a_ff
 
 
+async def _beating(ctx: TaskContext, aw: Awaitable[None], period_s: float = 0.5) -> None:
+    """Await ``aw`` (itself bounded by a timeout) while beating ``ctx``'s heartbeat."""
+    work = asyncio.ensure_future(aw)
+    tick: asyncio.Future[None] | None = None
+    try:
+        while not work.done():
+            ctx.beat()
+            tick = asyncio.ensure_future(ctx.clock.sleep(period_s))
+            await asyncio.wait({work, tick}, return_when=asyncio.FIRST_COMPLETED)
+            tick.cancel()
+        work.result()
+    finally:
+        work.cancel()
+        if tick is not None:
+            tick.cancel()
+
+
 class FlightTask:
     """See the module docstring; :meth:`run` is the supervised task."""
 
@@ -227,7 +244,8 @@ class FlightTask:
         fcfg = self.cfg.flight
         ctx.cancel_on_stop = True  # nothing to hand back before PX4 answers: a stop cancels this
         try:
-            await wait_for(ctx.clock, self.autopilot.connect(), fcfg.connect_timeout_s)
+            connect = wait_for(ctx.clock, self.autopilot.connect(), fcfg.connect_timeout_s)
+            await _beating(ctx, connect)  # a bounded wait for PX4 is no stall
         except (TimeoutError, AutopilotError) as exc:
             log.error("flight.connect_failed", error=str(exc) or "timeout")
             raise

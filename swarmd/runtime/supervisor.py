@@ -7,8 +7,14 @@
   backoff if its spec allows. The other tasks keep running -- the setpoint stream that carries
   the failsafe must outlive a crashed estimator.
 * A task with ``stall_timeout_s`` must call :meth:`TaskContext.beat` at least that often; a task
-  that stops beating is a fault too, and while any task is stalled the systemd watchdog is *not*
-  pinged, so systemd restarts a daemon that is truly stuck.
+  that stops beating is a fault too. Still stalled after twice its timeout, it is cancelled and
+  restarted like a failed task. While a task declared ``watchdog`` (the setpoint path) is
+  stalled the systemd watchdog is *not* pinged (:attr:`Supervisor.watchdog_ok`), so systemd
+  restarts a daemon whose flight path is stuck; any other stall is left to the flight layer's
+  failsafe and to the restart, not to a kill in the air.
+* A task that ends cancelled while the daemon runs (a cancellation from elsewhere) is a fault and
+  restarts. The backoff (``restart_backoff_s``, doubling) starts over once a restarted task has
+  run ``RESET_BACKOFF_AFTER_S`` without a fault.
 * Shutdown is graceful, then forced: every task sees :attr:`TaskContext.stopping` set and gets
   ``graceful_s`` to return; whatever is left is cancelled and awaited for the rest of
   ``shutdown_s``. Tasks declared ``cancel_on_stop`` (readers and senders with nothing to finish)
@@ -34,6 +40,9 @@ import structlog
 from swarmd.runtime.clock import Clock, ticks
 
 log = structlog.get_logger(__name__)
+
+RESET_BACKOFF_AFTER_S = 60.0
+"""A restarted task that has run this long without a fault gets its restart backoff reset."""
 
 
 class TaskState(enum.Enum):
@@ -127,6 +136,8 @@ class TaskSpec:
     must_run: bool = True
     #: Its cancellation is its clean stop (it only waits for input or sends): no grace period.
     cancel_on_stop: bool = False
+    #: While it is stalled the systemd watchdog is not pinged (the daemon is restarted).
+    watchdog: bool = False
 
 
 @dataclass
@@ -138,6 +149,8 @@ class _Entry:
     restarts: int = 0
     next_start: float = 0.0
     last_fault: str = ""
+    started_at: float = 0.0
+    stall_cancelled: bool = False  # the supervisor cancelled it for stalling
 
 
 class Supervisor:
@@ -208,6 +221,13 @@ class Supervisor:
         return any(e.state == TaskState.STALLED for e in self._entries.values())
 
     @property
+    def watchdog_ok(self) -> bool:
+        """False while a task declared ``watchdog`` is stalled: withhold the systemd ping."""
+        return not any(
+            e.state == TaskState.STALLED and e.spec.watchdog for e in self._entries.values()
+        )
+
+    @property
     def stopping(self) -> bool:
         return self._stop.is_set()
 
@@ -248,7 +268,8 @@ class Supervisor:
             entry.ctx.last_beat = max(entry.ctx.last_beat, now)
 
     def _start(self, entry: _Entry) -> None:
-        entry.ctx.last_beat = self.clock.now()
+        entry.ctx.last_beat = entry.started_at = self.clock.now()
+        entry.stall_cancelled = False
         entry.ctx.cancel_on_stop = entry.spec.cancel_on_stop
         entry.state = TaskState.RUNNING
         entry.task = asyncio.create_task(self._wrap(entry), name=entry.spec.name)
@@ -261,6 +282,12 @@ class Supervisor:
         now = self.clock.now()
         for entry in self._entries.values():
             task = entry.task
+            if (
+                entry.restarts
+                and entry.state == TaskState.RUNNING
+                and now - entry.started_at >= RESET_BACKOFF_AFTER_S
+            ):
+                entry.restarts = 0  # a healthy run: the next fault starts the backoff over
             if entry.state == TaskState.RUNNING and task is not None and task.done():
                 await self._reap(entry, task, now)
             elif entry.state == TaskState.RUNNING and entry.spec.stall_timeout_s is not None:
@@ -270,11 +297,19 @@ class Supervisor:
                         entry, now, "stall", f"no progress for {now - entry.ctx.last_beat:.2f} s"
                     )
             elif entry.state == TaskState.STALLED:
+                limit = entry.spec.stall_timeout_s or 0.0
                 if task is not None and task.done():
                     await self._reap(entry, task, now)
-                elif now - entry.ctx.last_beat <= (entry.spec.stall_timeout_s or 0.0):
+                elif now - entry.ctx.last_beat <= limit:
                     entry.state = TaskState.RUNNING
                     log.warning("supervisor.task_recovered", task=entry.spec.name)
+                elif (
+                    task is not None
+                    and not entry.stall_cancelled
+                    and (now - entry.ctx.last_beat > 2.0 * limit)
+                ):
+                    entry.stall_cancelled = True  # stuck on an await: cancel it, then restart
+                    task.cancel()
             elif entry.state == TaskState.FAILED and entry.spec.restart and now >= entry.next_start:
                 entry.restarts += 1
                 log.warning(
@@ -283,9 +318,10 @@ class Supervisor:
                 self._start(entry)
 
     async def _reap(self, entry: _Entry, task: asyncio.Task[None], now: float) -> None:
-        if task.cancelled():
-            entry.state = TaskState.CANCELLED
-            await self._fault(entry, now, "exception", "task was cancelled unexpectedly")
+        if task.cancelled():  # not by a stop (then the supervisor no longer checks): restart it
+            entry.state = TaskState.FAILED
+            why = "cancelled after stalling" if entry.stall_cancelled else "cancelled unexpectedly"
+            await self._fault(entry, now, "exception", f"task was {why}")
             return
         exc = task.exception()
         if exc is None:
