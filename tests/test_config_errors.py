@@ -70,6 +70,18 @@ MISTAKES: list[Any] = [
      ["comms.rate_hz: Input should be greater than 0"]),
     ("controller rate zero", put("control.rate_hz", 0),
      ["control.rate_hz: Input should be greater than 0"]),
+    ("controller slower than its setpoint timeout", put("control.rate_hz", 2.0),
+     ["control.rate_hz 2 Hz is too slow for safety.setpoint_timeout_s 0.3 s (needs >= 6.66667 Hz: "
+      "two outputs per timeout)"]),
+    ("estimator slower than its estimate timeout", put("estimator.rate_hz", 1.5),
+     ["estimator.rate_hz 1.5 Hz is too slow for safety.estimate_timeout_s 0.5 s (needs >= 4 Hz: "
+      "two outputs per timeout)"]),
+    ("an infinite timeout", put("safety.vio_timeout_s", float("inf")),
+     ["safety.vio_timeout_s: Input should be a finite number"]),
+    ("nan in the formation centre", formation(center_ned=[float("nan"), 0.0, -1.0]),
+     ["formation.center_ned[0]: Input should be a finite number"]),
+    ("nan yaw", put("control.yaw_deg", float("nan")),
+     ["control.yaw_deg: Input should be a finite number"]),
     ("negative separation", put("safety.min_separation_m", -0.5),
      ["safety.min_separation_m: Input should be greater than 0"]),
     ("swarm id above 16 bits", put("swarm.id", 70000),

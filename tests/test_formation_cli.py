@@ -84,3 +84,24 @@ def test_preview_refuses_bad_input(
     assert "d1" in capsys.readouterr().err
     assert main(["formation", "preview", str(tmp_path / "missing.toml")]) == 2
     assert main(["formation", "preview", str(path), "--dt", "0"]) == 2
+
+
+@pytest.mark.parametrize("speed", ["0", "-1.5", "nan", "fast"])
+def test_formation_start_refuses_a_speed_that_is_not_positive(
+    speed: str, circle4_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Before, 0 or a negative speed silently flew the config's speed."""
+    with pytest.raises(SystemExit) as exit_info:
+        main(["formation", "start", "--config", str(circle4_path), "--speed", speed])
+    assert exit_info.value.code == 2
+    assert "argument --speed" in capsys.readouterr().err
+
+
+def test_an_unknown_log_level_is_a_usage_error_not_a_traceback(
+    circle4_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_info:
+        main(["run", "--config", str(circle4_path), "--drone", "0", "--log-level", "verbose"])
+    assert exit_info.value.code == 2
+    err = capsys.readouterr().err
+    assert "invalid choice: 'verbose'" in err and "Traceback" not in err

@@ -16,6 +16,17 @@ from swarmd.comms.messages import CommandKind
 from swarmd.control.formation import FormationError, FormationReference, reference_from_config
 
 
+def _positive(text: str) -> float:
+    """``--speed``: a finite number > 0 (0 or less is a mistake, not "the config's speed")."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(v) and v > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a speed > 0 m/s, got {text}")
+    return v
+
+
 def register(sub: Any) -> None:
     p = sub.add_parser(
         "formation",
@@ -60,7 +71,7 @@ def register(sub: Any) -> None:
         add_common(op)
         if action == "start":
             op.add_argument(
-                "--speed", type=float, help="formation speed, m/s (default: the config's)"
+                "--speed", type=_positive, help="formation speed, m/s (default: the config's)"
             )
         op.set_defaults(func=_operate, action_name=action)
 

@@ -10,7 +10,7 @@ from typing import Any
 from swarmd.cli.config_cmd import load_or_report
 from swarmd.config import SecretError
 from swarmd.daemon.main import run_daemon
-from swarmd.runtime.logging import configure_logging
+from swarmd.runtime.logging import LOG_LEVELS, configure_logging
 
 
 def register(sub: Any) -> None:
@@ -26,7 +26,9 @@ def register(sub: Any) -> None:
     p.add_argument("--config", required=True, help="swarm config TOML")
     p.add_argument("--drone", type=int, required=True, help="this drone's swarm index")
     p.add_argument("--log-format", choices=["auto", "json", "console"], default="auto")
-    p.add_argument("--log-level", default="info", help="debug, info, warning, error")
+    p.add_argument(
+        "--log-level", choices=LOG_LEVELS, default="info", help="debug, info, warning, error"
+    )
     p.set_defaults(func=_run)
 
 

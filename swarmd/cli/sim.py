@@ -9,7 +9,7 @@ from pathlib import Path
 from typing import Any
 
 from swarmd.cli.config_cmd import load_or_report
-from swarmd.runtime.logging import configure_logging
+from swarmd.runtime.logging import LOG_LEVELS, configure_logging
 from swarmd.sim.runner import SimOptions, SimReport, run_simulation
 
 
@@ -47,7 +47,9 @@ def register(sub: Any) -> None:
     p.add_argument("--sweep", action="store_true", help="reproduce the paper's Table II")
     p.add_argument("--seeds", type=int, default=6, help="seeds per sweep cell (default 6)")
     p.add_argument("--workers", type=int, default=2, help="sweep worker processes")
-    p.add_argument("--log-level", default="error", help="daemon log level (default error)")
+    p.add_argument(
+        "--log-level", choices=LOG_LEVELS, default="error", help="daemon log level (default error)"
+    )
     p.set_defaults(func=_run)
 
 

@@ -16,7 +16,7 @@ from types import FrameType
 from typing import Any
 
 from swarmd.config.loader import ConfigError
-from swarmd.runtime.logging import configure_logging
+from swarmd.runtime.logging import LOG_LEVELS, configure_logging
 from swarmd.sitl.harness import SitlError, SitlSwarm
 from swarmd.sitl.setup import load_sitl_setup
 
@@ -59,7 +59,9 @@ def register(sub: Any) -> None:
     up.add_argument("--param", action="append", default=[], help="NAME=VALUE for every vehicle")
     up.add_argument("--no-daemons", action="store_true", help="vehicles and sensor service only")
     up.add_argument("--timeout", type=float, default=60.0, help="readiness timeout, s")
-    up.add_argument("--log-level", default="warning", help="harness log level (stderr)")
+    up.add_argument(
+        "--log-level", choices=LOG_LEVELS, default="warning", help="harness log level (stderr)"
+    )
     up.set_defaults(func=_up)
 
 

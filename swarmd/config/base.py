@@ -6,6 +6,10 @@ from pydantic import BaseModel, ConfigDict
 
 
 class Section(BaseModel):
-    """Base of all config sections: unknown keys are errors, values are validated on assignment."""
+    """Base of all config sections: unknown keys are errors, values are validated on assignment,
+    and no float may be ``inf`` or ``nan`` (TOML allows both; a bound compared with ``nan`` is
+    never exceeded, and an infinite timeout or speed limit is none)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )

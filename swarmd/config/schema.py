@@ -141,9 +141,26 @@ class SwarmConfig(Section):
                 f"neighbour), beyond the {self.link_payload_bytes} B link payload"
             )
         errors += _formation_errors(self)
+        errors += _rate_errors(self)
         if errors:
             raise ValueError("; ".join(errors))
         return self
+
+
+def _rate_errors(cfg: SwarmConfig) -> list[str]:
+    """A loop must refresh its output at least twice within the timeout that calls it stale:
+    slower, every take-off would end in the failsafe hold."""
+    errors = []
+    for rate, name, timeout, tname in (
+        (cfg.control.rate_hz, "control.rate_hz", cfg.safety.setpoint_timeout_s, "setpoint"),
+        (cfg.estimator.rate_hz, "estimator.rate_hz", cfg.safety.estimate_timeout_s, "estimate"),
+    ):
+        if 2.0 / rate > timeout:
+            errors.append(
+                f"{name} {rate:g} Hz is too slow for safety.{tname}_timeout_s {timeout:g} s "
+                f"(needs >= {2.0 / timeout:g} Hz: two outputs per timeout)"
+            )
+    return errors
 
 
 def nominal_starts_ned(cfg: SwarmConfig) -> NDArray[np.float64]:

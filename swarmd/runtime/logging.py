@@ -16,6 +16,10 @@ import structlog
 LogFormat = Literal["auto", "json", "console"]
 
 
+LOG_LEVELS = ("debug", "info", "warning", "error", "critical")
+"""The ``--log-level`` choices of the CLI commands."""
+
+
 def configure_logging(
     *, fmt: LogFormat = "auto", level: str = "info", stream: TextIO | None = None
 ) -> None:
