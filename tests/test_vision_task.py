@@ -17,7 +17,7 @@ from swarmd.config import load_config
 from swarmd.daemon.state import DroneState
 from swarmd.daemon.vision_tasks import feed_roi_hints
 from swarmd.runtime.clock import MonotonicClock, VirtualClock
-from swarmd.runtime.datums import Detection, RelativeEstimate, ServoReading, VioSample
+from swarmd.runtime.datums import Detection, RelativeEstimate, ServoReading, VioSample, VioStatus
 from swarmd.runtime.state import Topic
 from swarmd.vision import (
     Attitude,
@@ -181,6 +181,45 @@ async def test_camera_failure_raises() -> None:
     task = _task(FailingSource([]), [])
     with pytest.raises(CameraError, match="cable unplugged"):
         await asyncio.wait_for(task.run(), 10.0)
+
+
+class GlitchOnceSource(ListSource):
+    """A USB camera that fails once, then (reopened, as LazyFrameSource does) delivers again."""
+
+    def __init__(self, frames: Sequence[Frame], period_s: float) -> None:
+        super().__init__(frames, period_s)
+        self.failed = False
+
+    def read(self) -> Frame | None:
+        if not self.failed:
+            self.failed = True
+            raise CameraError("USB glitch")
+        return super().read()
+
+    def close(self) -> None:  # closed by the failed run; the next read opens the device again
+        pass
+
+
+async def test_a_restarted_camera_task_delivers_again_after_a_fault() -> None:
+    """The supervisor restarts the same CameraTask after a camera fault: its second run must
+    process frames, not return at once on the first run's closed mailbox or stale end."""
+    out: list[Detection] = []
+    task = _task(GlitchOnceSource(_frames(5), period_s=0.05), out)
+    _feed(task, 9.9, 10.5)
+    with pytest.raises(CameraError, match="USB glitch"):
+        await asyncio.wait_for(task.run(), 10.0)
+    await asyncio.wait_for(task.run(), 10.0)  # the stream ends after its 5 frames
+    assert task.counters["frames"] >= 3 and len(out) == task.counters["frames"]
+
+
+def test_lost_vio_never_enters_the_attitude_history() -> None:
+    task = _task(ListSource([]), [])
+    task.push_vio(VioSample(1.0, "vio", ZERO, ZERO, yaw_rad=0.3))
+    task.push_vio(VioSample(1.01, "vio", ZERO, ZERO, yaw_rad=2.5, status=VioStatus.LOST))
+    assert task.counters["attitude_rejected"] == 1
+    assert task.attitude_history.attitude_at(1.0).yaw_rad == pytest.approx(0.3)
+    # the newest attitude is still the last good one: nothing towards the LOST yaw 2.5
+    assert task.attitude_history.attitude_at(1.01).yaw_rad == pytest.approx(0.3)
 
 
 def test_servo_angle_and_attitude_interpolated_at_the_image_time() -> None:

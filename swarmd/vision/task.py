@@ -34,7 +34,7 @@ import structlog
 from numpy.typing import NDArray
 
 from swarmd.runtime.clock import Clock
-from swarmd.runtime.datums import Detection, ServoReading, VioSample
+from swarmd.runtime.datums import Detection, ServoReading, VioSample, VioStatus
 from swarmd.runtime.state import Topic
 from swarmd.vision.camera import CameraModel
 from swarmd.vision.chain import Attitude
@@ -244,6 +244,7 @@ class CameraTask:
         # CPU seconds of the capture / detection threads so far (each written by its thread only)
         self._thread_cpu_s = [0.0, 0.0]
         self._mailbox = _Mailbox()
+        self._dropped_before = 0  # frames dropped in earlier runs
         self._hints: list[tuple[float, float, float]] = []
         self._hints_lock = threading.Lock()
         self._sample_event = asyncio.Event()
@@ -253,7 +254,7 @@ class CameraTask:
 
     @property
     def frames_dropped(self) -> int:
-        return self._mailbox.dropped
+        return self._dropped_before + self._mailbox.dropped
 
     def push_servo(self, reading: ServoReading) -> None:
         if self.servo_history is not None and not self.servo_history.push(
@@ -263,6 +264,9 @@ class CameraTask:
         self._sample_event.set()
 
     def push_vio(self, sample: VioSample) -> None:
+        if sample.status is VioStatus.LOST:  # finite but meaningless: never an attitude
+            self.counters["attitude_rejected"] += 1
+            return
         att = Attitude(sample.roll_rad, sample.pitch_rad, sample.yaw_rad)
         if not self.attitude_history.push_attitude(sample.t, att):
             self.counters["attitude_rejected"] += 1
@@ -387,8 +391,16 @@ class CameraTask:
         return self.builder.build(frame_t, markers, servo, attitude, yaws)
 
     async def run(self) -> None:
-        """Run until cancelled (or the stream ends: returns; a camera fault: raises)."""
+        """Run until cancelled (or the stream ends: returns; a camera fault: raises).
+
+        Each run has its own hand-over mailbox and result queue, so the supervisor's restart after
+        a camera fault starts clean (the source reopens on its next read, see
+        :class:`~swarmd.daemon.drivers.LazyFrameSource`) instead of finding the last run's end.
+        """
         loop = asyncio.get_running_loop()
+        self._dropped_before += self._mailbox.dropped
+        self._mailbox = _Mailbox()
+        self._results = asyncio.Queue()
         stop = threading.Event()
         threads = [
             threading.Thread(target=self._capture_loop, args=(loop, stop), daemon=True),
@@ -419,7 +431,7 @@ class CameraTask:
             for th in threads:
                 with contextlib.suppress(RuntimeError):
                     await asyncio.to_thread(th.join, 2.0)
-            self.counters["dropped"] = self._mailbox.dropped
+            self.counters["dropped"] = self.frames_dropped
 
 
 def camera_task_from_config(
