@@ -144,3 +144,21 @@ def test_sigma_grows_with_distance_and_has_a_floor() -> None:
     # 3-D: depth z * sigma_c / L = 5 * 0.25 / 6.1 px = 0.20 m (+) ray direction 0.45 R; per axis
     expected = math.hypot(5 * 0.25 / (305.6 * 0.1 / 5), 0.45 * R) / math.sqrt(3)
     assert far.sigma_m == pytest.approx(expected, rel=1e-3)
+
+
+def test_markers_of_one_id_too_far_apart_for_one_body_are_left_out() -> None:
+    """A second 'id 2' metres from the real one (a false decode, another swarm's drone) was
+    averaged into the drone's centre, with a smaller sigma; the drone is now left out, counted."""
+    target = DronePose(2, np.array([2.0, 0.0, 0.0]), Attitude(yaw_rad=math.pi))
+    real = _observe(OBSERVER, target)
+    b = _builder(CameraMount())
+    (alone,) = b.build(0.0, real, 0.0, OBSERVER.attitude)
+    other = _fake(2, (1.5, 0.08, 4.5))
+    assert b.build(0.0, [*real, other], 0.0, OBSERVER.attitude) == []
+    assert b.counters["inconsistent"] == 1
+    # two real faces of one drone (0.17 m apart) still fuse
+    two = _observe(
+        OBSERVER, DronePose(2, np.array([2.0, 0.5, 0.0]), Attitude(yaw_rad=math.pi + 0.9))
+    )
+    assert len(two) == 2 and len(b.build(0.0, two, 0.0, OBSERVER.attitude)) == 1
+    assert b.counters["inconsistent"] == 1 and alone.n_markers == 1

@@ -72,7 +72,10 @@ class DetectionBuilder:
     """Turns one frame's marker detections into ``Detection`` datums, counting rejections.
 
     Counters (:attr:`counters`): ``unknown_id``, ``own_id``, ``beyond_range``,
-    ``reprojection`` (marker reprojection error above the limit), ``invalid`` (non-finite).
+    ``reprojection`` (marker reprojection error above the limit), ``invalid`` (non-finite),
+    ``inconsistent`` (markers of one id further apart than one body allows: ``|m_a - m_b| >
+    2 R + 3 hypot(sigma_a, sigma_b)`` with the depth sigmas -- a false decode, a reflection or
+    another swarm's drone with that id; the drone is left out of the frame rather than averaged).
     """
 
     def __init__(
@@ -147,6 +150,9 @@ class DetectionBuilder:
         for peer, group in sorted(by_peer.items()):
             pts_cam = np.array([m.position_cam for m in group])
             markers_ned = (pts_cam @ r_frd_cam.T + lens_frd) @ r_ned_frd.T
+            if len(group) > 1 and not self._one_body(group, markers_ned):
+                self.counters["inconsistent"] += 1
+                continue
             yaw = None if peer_yaw_rad is None else peer_yaw_rad.get(peer)
             est = self.estimate_centre(group, markers_ned, lens_ned, yaw)
             if est is None or not np.isfinite(est.centre_ned).all():
@@ -167,6 +173,18 @@ class DetectionBuilder:
                 )
             )
         return out
+
+    def _one_body(self, group: Sequence[MarkerDetection], markers_ned: Array) -> bool:
+        """Whether every two markers of ``group`` can sit on one body (see the class doc)."""
+        sig = [self._depth_sigma(m) for m in group]
+        for a in range(len(group)):
+            for b in range(a + 1, len(group)):
+                d = markers_ned[a] - markers_ned[b]
+                if math.sqrt(float(d @ d)) > 2.0 * self.body_radius_m + 3.0 * math.hypot(
+                    sig[a], sig[b]
+                ):
+                    return False
+        return True
 
     def _depth_sigma(self, m: MarkerDetection) -> float:
         q = m.quality
