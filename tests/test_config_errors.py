@@ -88,6 +88,8 @@ MISTAKES: list[Any] = [
      ["swarm.id: Input should be less than or equal to 65535"]),
     ("udp port above 65535", put("comms.udp_port", 70000),
      ["comms.udp_port: Input should be less than 65536"]),
+    ("unicast ports past 65535", put("comms", {**UDP_UNICAST, "udp_port": 65534}),
+     ["comms.udp_port 65534: unicast uses ports up to udp_port + 4 = 65538, above 65535"]),
     ("servo id 254 (broadcast)", put("drones.0.servo", {"id": 254}),
      ["drones[0].servo.id: Input should be less than or equal to 252"]),
     ("servo min above max", put("drones.1.servo", {"min_deg": 100.0, "max_deg": -100.0}),

@@ -442,3 +442,15 @@ async def test_rejections_merge_frame_marker_and_detector_counts(circle4_path: P
     r = task.rejections()
     assert r["unknown_id"] >= 2 and r["dropped"] == task.frames_dropped
     assert r["unsynced"] == 0
+
+
+def test_peer_yaws_leave_out_reports_older_than_the_limit() -> None:
+    from swarmd.daemon.vision_tasks import peer_yaws
+    from swarmd.runtime.datums import PeerReport
+
+    clock = VirtualClock(10.0)
+    state = DroneState(0, 3)
+    for j, t in ((1, 9.5), (2, 7.0)):  # drone 2 last heard 3 s ago
+        rep = PeerReport(t, "link", j, 1, ZERO, ZERO, yaw_rad=0.1 * j)
+        state.peers[j].publish(rep, t)
+    assert peer_yaws(state, clock, 2.0)() == {1: pytest.approx(0.1)}

@@ -142,6 +142,12 @@ class SwarmConfig(Section):
             )
         errors += _formation_errors(self)
         errors += _rate_errors(self)
+        top = self.comms.udp_port + len(self.drones)  # unicast: drone i on +i, the operator on +N
+        if self.comms.transport == "udp" and self.comms.udp_mode == "unicast" and top > 65535:
+            errors.append(
+                f"comms.udp_port {self.comms.udp_port}: unicast uses ports up to udp_port + "
+                f"{len(self.drones)} = {top}, above 65535"
+            )
         if errors:
             raise ValueError("; ".join(errors))
         return self

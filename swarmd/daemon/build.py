@@ -326,7 +326,12 @@ def build_drone(
     if ports.camera is not None or ports.frame_source is not None:
         source = ports.frame_source if ports.frame_source is not None else PushFrameSource()
         rt.camera = camera_task_from_config(
-            cfg, index, source, clock, detection_publisher(state, clock), peer_yaw=peer_yaws(state)
+            cfg,
+            index,
+            source,
+            clock,
+            detection_publisher(state, clock),
+            peer_yaw=peer_yaws(state, clock, cfg.safety.peer_timeout_s),
         )
         feed_histories(state, rt.camera)
         feed_roi_hints(state, rt.camera, 1.0 / d.camera.fps)

@@ -93,14 +93,18 @@ def detection_publisher(state: DroneState, clock: Clock) -> Callable[[Sequence[D
     return publish
 
 
-def peer_yaws(state: DroneState) -> Callable[[], Mapping[int, float]]:
-    """The neighbours' latest broadcast yaw (sharpens the camera's drone-centre estimate)."""
+def peer_yaws(
+    state: DroneState, clock: Clock, max_age_s: float
+) -> Callable[[], Mapping[int, float]]:
+    """The neighbours' broadcast yaw, from reports at most ``max_age_s`` old (it sharpens the
+    camera's drone-centre estimate; a stale yaw would bias it with a confident sigma)."""
 
     def yaws() -> Mapping[int, float]:
+        now = clock.now()
         out = {}
         for j, topic in state.peers.items():
             rep = topic.value()
-            if rep is not None:
+            if rep is not None and now - rep.t <= max_age_s:
                 out[j] = rep.yaw_rad
         return out
 
