@@ -295,18 +295,24 @@ async def test_peer_time_is_mapped_with_offset_and_min_latency() -> None:
     assert link.handle(b"garbage", 1002.0) is None and rx.rejections["format"] == 1
 
 
-async def test_operator_retries_until_every_drone_acks() -> None:
-    from swarmd.comms.operator import CommandDeduplicator, command_and_collect
-
-    clock = MonotonicClock()
+async def _multicast_links(indices: tuple[int, ...], clock: MonotonicClock) -> list[SwarmLink]:
+    """One link per index on a fresh loopback multicast group and port."""
     port = free_port()
     group = f"239.255.{random.randint(1, 254)}.{random.randint(1, 254)}"
-    links: list[SwarmLink] = []
-    for index in (0, 1, 2, OPERATOR):
+    links = []
+    for index in indices:
         transport = await UdpTransport.open(
             clock=clock, mode="multicast", port=port, group=group, ttl=0
         )
         links.append(make_link(index, transport, clock))
+    return links
+
+
+async def test_operator_retries_until_every_drone_acks() -> None:
+    from swarmd.comms.operator import CommandDeduplicator, command_and_collect
+
+    clock = MonotonicClock()
+    links = await _multicast_links((0, 1, 2, OPERATOR), clock)
     *drones, op = links
     dedup = [CommandDeduplicator(), CommandDeduplicator(), CommandDeduplicator()]
     executed: list[tuple[int, int]] = []
@@ -349,14 +355,7 @@ async def test_formation_start_time_is_the_same_on_every_drone_whichever_copy_it
     from swarmd.comms.operator import FORMATION_START_LEAD_S, command_and_collect
 
     clock = MonotonicClock()
-    port = free_port()
-    group = f"239.255.{random.randint(1, 254)}.{random.randint(1, 254)}"
-    links: list[SwarmLink] = []
-    for index in (0, 2, OPERATOR):
-        transport = await UdpTransport.open(
-            clock=clock, mode="multicast", port=port, group=group, ttl=0
-        )
-        links.append(make_link(index, transport, clock))
+    links = await _multicast_links((0, 2, OPERATOR), clock)
     *drones, op = links
     heard: dict[int, tuple[float, float]] = {}  # drone -> (reception time, start_t)
     skip_first = {1}  # drones[1] (drone 2) misses the first copy: it acts on a re-send

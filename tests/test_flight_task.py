@@ -412,6 +412,16 @@ async def test_failsafe_brakes_within_the_accel_limit_on_the_configured_yaw(
         await _close(rig)
 
 
+async def _in_hold_with_an_estimate(rig: Rig, cfg: SwarmConfig) -> np.ndarray:
+    """Airborne in hold with a (zero) estimate published: a formation start can be judged.
+    Returns the swarm's airborne start positions."""
+    await _airborne(rig)
+    now = rig.clock.now()
+    est = RelativeEstimate(now, "test", np.zeros((cfg.n_drones, 3)), (False,) * cfg.n_drones)
+    rig.state.estimate.publish(est, now)
+    return airborne_starts_ned(cfg)
+
+
 async def test_formation_speed_beyond_the_formation_schema_is_refused(cfg: SwarmConfig) -> None:
     cfg = cfg.model_copy(
         update={
@@ -421,11 +431,7 @@ async def test_formation_speed_beyond_the_formation_schema_is_refused(cfg: Swarm
     )
     rig = _make_rig(cfg)
     try:
-        await _airborne(rig)
-        now = rig.clock.now()
-        est = RelativeEstimate(now, "test", np.zeros((cfg.n_drones, 3)), (False,) * cfg.n_drones)
-        rig.state.estimate.publish(est, now)
-        starts = airborne_starts_ned(cfg)
+        starts = await _in_hold_with_an_estimate(rig, cfg)
         ack = await rig.command("formation_start", 5, speed_mps=5.5, start_positions_ned=starts)
         assert not ack.accepted
         assert ack.code == "bad_argument"
@@ -443,11 +449,8 @@ async def test_formation_runs_from_the_operator_start_time(cfg: SwarmConfig) -> 
     this drone heard the command; a start time far from now is refused."""
     rig = _make_rig(cfg)
     try:
-        await _airborne(rig)
+        starts = await _in_hold_with_an_estimate(rig, cfg)
         now = rig.clock.now()
-        est = RelativeEstimate(now, "test", np.zeros((cfg.n_drones, 3)), (False,) * cfg.n_drones)
-        rig.state.estimate.publish(est, now)
-        starts = airborne_starts_ned(cfg)
         far = await rig.command(
             "formation_start", 6, start_positions_ned=starts, start_t=now + 30.0
         )
