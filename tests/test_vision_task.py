@@ -454,3 +454,27 @@ def test_peer_yaws_leave_out_reports_older_than_the_limit() -> None:
         rep = PeerReport(t, "link", j, 1, ZERO, ZERO, yaw_rad=0.1 * j)
         state.peers[j].publish(rep, t)
     assert peer_yaws(state, clock, 2.0)() == {1: pytest.approx(0.1)}
+
+
+class SlowCloseSource(ListSource):
+    """A camera whose release waits 0.3 s (a capture thread hung in grab() holds the device)."""
+
+    def close(self) -> None:
+        time.sleep(0.3)
+        super().close()
+
+
+async def test_closing_a_slow_camera_does_not_block_the_event_loop() -> None:
+    task = _task(SlowCloseSource([]), [])
+    ticks = 0
+
+    async def loop_ticks() -> None:
+        nonlocal ticks
+        while True:
+            await asyncio.sleep(0.01)
+            ticks += 1
+
+    ticker = asyncio.create_task(loop_ticks())
+    await asyncio.wait_for(task.run(), 5.0)  # end of stream at once, then the 0.3 s close
+    ticker.cancel()
+    assert ticks >= 10  # the loop kept running while the camera closed

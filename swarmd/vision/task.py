@@ -71,7 +71,8 @@ class FrameSource(Protocol):
         ...
 
     def close(self) -> None:
-        """Release the device (called from the loop thread; makes a blocked ``read`` return)."""
+        """Release the device (called from a worker thread, never the loop's: it may block
+        while a ``read`` holds the device; it makes a blocked ``read`` return)."""
         ...
 
 
@@ -427,7 +428,8 @@ class CameraTask:
         finally:
             stop.set()
             self._mailbox.close()
-            self.source.close()
+            # off the loop: closing a camera whose capture thread hangs in grab() waits for it
+            await asyncio.to_thread(self.source.close)
             for th in threads:
                 with contextlib.suppress(RuntimeError):
                     await asyncio.to_thread(th.join, 2.0)
