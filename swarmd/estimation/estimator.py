@@ -29,9 +29,9 @@ the frame time with the relative velocity: ``p_ij + dv age``, ``p_ji - dv age``.
 Each block exists only when its data arrived this frame (and its ablation switch is on); the prior
 is always there, so every row stays solvable. A row's last-measurement time (``age_s``, ``stale``)
 is the frame time for a detection or range, and the report time ``t - age`` for a VIO block, so a
-neighbour heard of only through extrapolated VIO goes stale ``stale_after_s`` after its report. Rows are independent given the frame, and are solved
-together by the batched Gauss-Newton in :func:`swarmd.estimation.residuals.solve`, warm-started
-from ``x(k-1)``.
+neighbour heard of only through extrapolated VIO goes stale ``stale_after_s`` after its report.
+Rows are independent given the frame, and are solved together by the batched Gauss-Newton in
+:func:`swarmd.estimation.residuals.solve`, warm-started from ``x(k-1)``.
 
 Eq. J_init (static window, no VIO): every own detection, peer detection and gated range of the
 window is a block on the constant ``x_ij^0``. A neighbour with no detection in the window stays
@@ -136,8 +136,9 @@ class NeighbourQuality:
     """How much to trust row j.
 
     ``age_s`` is the time since the last measurement block (detection either way or range at its
-    frame time, VIO at its report time; inf if never); ``stale`` is ``age_s > stale_after_s`` or not initialised; ``blocks_used`` are
-    the blocks of the last solve; ``cov_ned`` is the Gauss-Newton covariance ``H^-1`` (m^2, NED).
+    frame time, VIO at its report time; inf if never); ``stale`` is ``age_s > stale_after_s`` or
+    not initialised; ``blocks_used`` are the blocks of the last solve; ``cov_ned`` is the
+    Gauss-Newton covariance ``H^-1`` (m^2, NED).
     """
 
     peer: int
