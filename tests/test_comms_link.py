@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import random
 import socket
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Coroutine
 from typing import Any
 
 import numpy as np
@@ -308,32 +309,63 @@ async def _multicast_links(indices: tuple[int, ...], clock: MonotonicClock) -> l
     return links
 
 
+def _acking_drone(
+    link: SwarmLink, clock: MonotonicClock, on_command: Callable[[Command], None], *, miss: int = 0
+) -> Coroutine[Any, Any, None]:
+    """A drone that misses the first ``miss`` copies (lossy radio), then hands every command it
+    hears to ``on_command`` and acks it."""
+
+    async def serve() -> None:
+        missed = 0
+        while True:
+            cmd = await link.commands.get()
+            if missed < miss:
+                missed += 1
+                continue
+            on_command(cmd)
+            await link.send(
+                Ack(t=clock.now(), command_id=cmd.command_id, kind=cmd.kind, accepted=True)
+            )
+
+    return serve()
+
+
+@contextlib.asynccontextmanager
+async def _running(
+    links: list[SwarmLink], drones: list[Coroutine[Any, Any, None]]
+) -> AsyncIterator[None]:
+    """Every link's receive loop and every drone coroutine, stopped and closed on exit."""
+    tasks = [asyncio.create_task(link.run()) for link in links]
+    tasks += [asyncio.create_task(d) for d in drones]
+    try:
+        yield
+    finally:
+        for t in tasks[len(links) :]:
+            t.cancel()
+        for link in links:
+            await link.transport.close()
+        await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 1.0)
+
+
 async def test_operator_retries_until_every_drone_acks() -> None:
     from swarmd.comms.operator import CommandDeduplicator, command_and_collect
 
     clock = MonotonicClock()
     links = await _multicast_links((0, 1, 2, OPERATOR), clock)
     *drones, op = links
-    dedup = [CommandDeduplicator(), CommandDeduplicator(), CommandDeduplicator()]
     executed: list[tuple[int, int]] = []
-    ignore_first = {2}  # drone 2 misses the first copy (lossy radio)
 
-    async def serve(i: int) -> None:
-        link = drones[i]
-        while True:
-            cmd = await link.commands.get()
-            if i in ignore_first:
-                ignore_first.discard(i)
-                continue
-            if dedup[i].is_new(cmd):
+    def executor(i: int) -> Callable[[Command], None]:
+        dedup = CommandDeduplicator()
+
+        def execute(cmd: Command) -> None:
+            if dedup.is_new(cmd):
                 executed.append((i, cmd.command_id))
-            await link.send(
-                Ack(t=clock.now(), command_id=cmd.command_id, kind=cmd.kind, accepted=True)
-            )
 
-    tasks = [asyncio.create_task(link.run()) for link in links]
-    tasks += [asyncio.create_task(serve(i)) for i in range(3)]
-    try:
+        return execute
+
+    servers = [_acking_drone(drones[i], clock, executor(i), miss=i // 2) for i in range(3)]
+    async with _running(links, servers):  # drone 2 misses the first copy
         acks = await command_and_collect(
             op, CommandKind.LAND, command_id=41, timeout_s=2.0, retry_s=0.05
         )
@@ -343,12 +375,6 @@ async def test_operator_retries_until_every_drone_acks() -> None:
             op, CommandKind.HOLD, command_id=42, target=1, timeout_s=0.3, retry_s=0.1
         )
         assert list(only_1) == [1]  # addressed to drone 1 alone
-    finally:
-        for t in tasks[len(links) :]:
-            t.cancel()
-        for link in links:
-            await link.transport.close()
-        await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 1.0)
 
 
 async def test_formation_start_time_is_the_same_on_every_drone_whichever_copy_it_heard() -> None:
@@ -358,24 +384,17 @@ async def test_formation_start_time_is_the_same_on_every_drone_whichever_copy_it
     links = await _multicast_links((0, 2, OPERATOR), clock)
     *drones, op = links
     heard: dict[int, tuple[float, float]] = {}  # drone -> (reception time, start_t)
-    skip_first = {1}  # drones[1] (drone 2) misses the first copy: it acts on a re-send
 
-    async def serve(k: int) -> None:
-        link = drones[k]
-        while True:
-            cmd = await link.commands.get()
-            if k in skip_first:
-                skip_first.discard(k)
-                continue
+    def record(k: int) -> Callable[[Command], None]:
+        def on(cmd: Command) -> None:
             assert cmd.start_t is not None
             heard.setdefault(k, (clock.now(), cmd.start_t))
-            await link.send(
-                Ack(t=clock.now(), command_id=cmd.command_id, kind=cmd.kind, accepted=True)
-            )
 
-    tasks = [asyncio.create_task(link.run()) for link in links]
-    tasks += [asyncio.create_task(serve(k)) for k in range(2)]
-    try:
+        return on
+
+    # drones[1] (drone 2) misses the first copy: it acts on a re-send
+    servers = [_acking_drone(drones[k], clock, record(k), miss=k) for k in range(2)]
+    async with _running(links, servers):
         await asyncio.sleep(0.1)  # states first: the drones know no operator clock yet anyway
         sent = clock.now()
         acks = await command_and_collect(
@@ -387,12 +406,6 @@ async def test_formation_start_time_is_the_same_on_every_drone_whichever_copy_it
         assert t_resend - t_first >= 0.09  # drone 2 acted on a copy sent a retry later ...
         assert abs(start_a - start_b) < 0.005  # ... and starts the reference with drone 0
         assert start_a == pytest.approx(sent + FORMATION_START_LEAD_S, abs=0.02)
-    finally:
-        for t in tasks[len(links) :]:
-            t.cancel()
-        for link in links:
-            await link.transport.close()
-        await asyncio.wait_for(asyncio.gather(*tasks, return_exceptions=True), 1.0)
 
 
 def test_state_from_vio_and_detections() -> None:

@@ -79,13 +79,12 @@ def hold_velocity_ned(
     kp: float = 1.0,
 ) -> NDArray[np.float64]:
     """Position-hold velocity ``v = kp (hold - pos)``, clamped to half the speed limit (NED)."""
-    v: NDArray[np.float64] = kp * (np.asarray(hold_ned, dtype=np.float64) - pos_ned)
-    vmax = 0.5 * safety.max_speed_mps
-    n = float(np.linalg.norm(v))
-    return v * (vmax / n) if n > vmax else v
+    v = kp * (np.asarray(hold_ned, dtype=np.float64) - pos_ned)
+    return _clip_norm(v, 0.5 * safety.max_speed_mps)
 
 
 def _clip_norm(v: NDArray[np.float64], limit: float) -> NDArray[np.float64]:
+    """``v`` shortened to norm ``limit`` if longer."""
     n = float(np.linalg.norm(v))
     return v * (limit / n) if n > limit else v
 
