@@ -16,8 +16,10 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
+from swarmd.comms import Reason
 from swarmd.config import SwarmConfig, load_config
 from swarmd.control.formation import airborne_starts_ned
+from swarmd.daemon.build import wire_ack
 from swarmd.daemon.controller_task import ControllerTask
 from swarmd.daemon.flight_task import FlightTask, InternalEvent
 from swarmd.daemon.ports import AutopilotError, AutopilotStatus
@@ -492,3 +494,60 @@ async def test_waiting_for_a_slow_px4_is_not_a_stall(cfg: SwarmConfig) -> None:
     sup.request_stop()
     await clock.advance(1.0)
     assert await runner == 0
+
+
+# -- a daemon stop while airborne lands first, with odometry still streaming to PX4 --
+
+
+async def test_a_stop_while_airborne_lands_first_with_odometry_streaming(rig: Rig) -> None:
+    await _airborne(rig)
+    odometry: list[float] = []
+    send = rig.autopilot.send_odometry
+
+    async def send_odometry(vio: VioSample) -> None:
+        odometry.append(rig.clock.now())
+        await send(vio)
+
+    rig.autopilot.send_odometry = send_odometry  # type: ignore[method-assign]
+    t0 = rig.clock.now()
+    drain = asyncio.create_task(rig.flight.land_before_stop())
+    await rig.clock.advance(0.05)
+    assert rig.phase() == Phase.LANDING
+    assert rig.calls["land"] and rig.calls["land"][-1] >= t0
+    ack = await rig.command("takeoff", 9)  # nothing new is flown while the daemon stops
+    assert (ack.accepted, ack.code) == (False, "stopping")
+    assert wire_ack(ack, rig.flight).reason == Reason.STOPPING  # what the operator is told
+    await rig.clock.advance(5.0)
+    assert drain.done() and drain.exception() is None
+    assert rig.phase() == Phase.LANDED
+    assert not rig.vehicle.state.armed
+    assert rig.vehicle.state.pos_ned[2] == pytest.approx(0.0, abs=0.02)
+    landed_at = rig.flight.machine.history[-1].t
+    streamed = [t for t in odometry if t0 <= t <= landed_at]
+    # the external-vision odometry went on at the setpoint rate down to touch-down
+    assert max(np.diff(streamed)) <= 1.0 / rig.flight.cfg.flight.setpoint_rate_hz + 1e-6
+    assert streamed[-1] >= landed_at - 0.05
+
+
+async def test_a_stop_on_the_ground_returns_at_once_and_refuses_takeoff(rig: Rig) -> None:
+    await rig.clock.advance(0.2)
+    rig.events.put_nowait(InternalEvent(Event.INIT_DONE, "test"))
+    await rig.clock.advance(0.1)
+    assert rig.phase() == Phase.READY
+    drain = asyncio.create_task(rig.flight.land_before_stop())
+    await rig.clock.advance(0.0)
+    assert drain.done()
+    ack = await rig.command("takeoff", 3)
+    assert (ack.accepted, ack.code) == (False, "stopping")
+    assert not rig.vehicle.state.armed and "land" not in [c for c in rig.calls if rig.calls[c]]
+
+
+async def test_a_stop_with_px4_unreachable_does_not_wait_for_a_landing_it_cannot_see(
+    rig: Rig,
+) -> None:
+    await _airborne(rig)
+    rig.autopilot.connected = False  # the MAVLink link is gone
+    drain = asyncio.create_task(rig.flight.land_before_stop())
+    await rig.clock.advance(0.1)
+    assert drain.done() and drain.exception() is None
+    assert rig.phase().airborne  # it never saw a touch-down: the forced stop's land() follows

@@ -8,6 +8,7 @@ import os
 import signal
 import time
 from collections.abc import Iterator
+from typing import Any
 
 import numpy as np
 import pytest
@@ -107,6 +108,21 @@ def test_stalled_daemon_killed_daemon_and_lost_vehicle_during_formation(swarm: S
         time.sleep(0.3)
         seen = _phases(swarm)[1]  # '?' while its daemon re-adds the lost connection
     assert seen in ("failsafe", "landing", "landed")
-    out = swarm.cli("land", "--drone", "0")
-    assert out.returncode == 0, out.stdout
+    # daemon 0 stopped while airborne (systemctl stop): it lands first, still feeding PX4's
+    # estimator its odometry down to touch-down, and only then exits, cleanly
+    swarm.stop_daemon(0)
+    daemon = swarm.daemons[0]
+    descent: list[tuple[bool, dict[str, Any]]] = []
+    until = time.monotonic() + 30.0
+    while not (state := swarm.truth(drones=[0])[0])["landed"]:
+        descent.append((daemon.running, state))
+        assert time.monotonic() < until, "no touch-down after the stop"
+        time.sleep(0.2)
+    assert len(descent) >= 3, "landed before the stop was seen"
+    assert all(running for running, _ in descent), "the daemon exited before touch-down"
+    assert all(s["position_valid"] and s["mode"] == "LAND" for _, s in descent[2:]), descent
+    ev = [int(s["ev_count"]) for _, s in descent]
+    assert ev[-1] - ev[0] >= 20 * 0.2 * (len(ev) - 1), ev  # odometry kept flowing (>= 20 Hz)
+    assert daemon.wait(15.0) and daemon.returncode == 0
+    assert "flight.landed_before_stop" in daemon.log_path.read_text()
     swarm.wait_until(lambda s: s[0]["landed"], 20.0, drones=[0, 2, 3])

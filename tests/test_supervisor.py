@@ -7,6 +7,7 @@ import asyncio
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from structlog.testing import capture_logs
 
@@ -352,3 +353,92 @@ async def test_daemon_logs_each_tasks_cpu_share_every_period(circle4_path: Path)
         assert set(r["tasks_pct"]) == {"health", "spin"}
         assert 0.5 <= r["tasks_pct"]["spin"] < 1.5
         assert r["total_pct"] == pytest.approx(sum(r["tasks_pct"].values()), abs=0.02)
+
+
+# -- the drain: a stop lets declared tasks finish their job (land) while everything still runs --
+
+
+def _draining_supervisor(
+    clock: VirtualClock, landing_s: float, timeout_s: float
+) -> tuple[Supervisor, list[tuple[str, float]]]:
+    """A "flight" task whose drain takes ``landing_s`` and a "vio" task it depends on, which
+    records every sample it streams (name, time) until it is stopped."""
+    seen: list[tuple[str, float]] = []
+
+    async def vio(ctx: TaskContext) -> None:
+        while not ctx.stopping.is_set():
+            seen.append(("vio", ctx.clock.now()))
+            await ctx.clock.sleep(0.1)
+
+    async def flight(ctx: TaskContext) -> None:
+        await ctx.stopping.wait()
+        seen.append(("flight.stopped", ctx.clock.now()))
+
+    async def land() -> None:
+        seen.append(("land", clock.now()))
+        await clock.sleep(landing_s)
+        seen.append(("landed", clock.now()))
+
+    sup = Supervisor(clock, graceful_s=1.0, shutdown_s=2.0)
+    sup.add(TaskSpec("vio", vio, cancel_on_stop=True))
+    sup.add(TaskSpec("flight", flight, drain=land, drain_timeout_s=timeout_s))
+    return sup, seen
+
+
+async def test_a_stop_drains_first_with_every_task_still_running() -> None:
+    clock = VirtualClock()
+    sup, seen = _draining_supervisor(clock, landing_s=3.0, timeout_s=10.0)
+    runner = asyncio.create_task(sup.run())
+    await clock.run_until(1.0)
+    sup.request_stop()
+    assert sup.stopping
+    await clock.run_until(2.5)
+    assert not runner.done()
+    await clock.run_until(6.0)
+    assert await runner == 0
+    times = dict((k, t) for k, t in seen if k != "vio")
+    assert times["land"] == pytest.approx(1.0, abs=0.06)  # at the next supervisor check
+    assert times["landed"] == pytest.approx(4.0, abs=0.06)
+    assert times["landed"] <= times["flight.stopped"] <= times["landed"] + 0.06
+    vio = [t for k, t in seen if k == "vio"]
+    # the sensor kept streaming through the whole landing (no gap over one period)
+    during = [t for t in vio if times["land"] <= t <= times["landed"]]
+    assert len(during) >= 29 and max(np.diff(during)) <= 0.1001
+
+
+async def test_a_second_stop_request_skips_the_drain() -> None:
+    clock = VirtualClock()
+    sup, seen = _draining_supervisor(clock, landing_s=30.0, timeout_s=60.0)
+    runner = asyncio.create_task(sup.run())
+    await clock.run_until(1.0)
+    with capture_logs() as logs:
+        sup.request_stop()
+        await clock.run_until(2.0)
+        sup.request_stop()  # e.g. a second Ctrl-C
+        await clock.run_until(2.2)
+    assert runner.done() and runner.result() == 0
+    assert "landed" not in dict(seen)
+    assert any(e["event"] == "supervisor.drain_skipped" for e in logs)
+
+
+async def test_a_drain_past_its_timeout_or_failing_does_not_keep_the_daemon_up() -> None:
+    clock = VirtualClock()
+    sup, seen = _draining_supervisor(clock, landing_s=30.0, timeout_s=5.0)
+
+    async def broken() -> None:
+        raise RuntimeError("drain bug")
+
+    async def idle(ctx: TaskContext) -> None:
+        await ctx.stopping.wait()
+
+    sup.add(TaskSpec("other", idle, drain=broken, drain_timeout_s=5.0))
+    runner = asyncio.create_task(sup.run())
+    await clock.run_until(1.0)
+    with capture_logs() as logs:
+        sup.request_stop()
+        await clock.run_until(7.0)
+    assert runner.done() and runner.result() == 0
+    stopped = dict(seen)["flight.stopped"]
+    assert stopped == pytest.approx(6.0, abs=0.11)  # the 5 s timeout, then the shutdown
+    events = {e["event"] for e in logs}
+    assert {"supervisor.drain_timeout", "supervisor.drain_failed"} <= events

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import pytest
 
+from swarmd.flight.config import FlightConfig
+
 from .conftest import REPO
 
 UNIT = REPO / "systemd" / "swarmd@.service"
@@ -54,6 +56,9 @@ def test_unit_has_the_safety_relevant_settings() -> None:
     assert "NUMBA_CACHE_DIR=/var/cache/swarmd/numba" in settings["Environment"]
     assert "/var/cache/swarmd" in settings["ReadWritePaths"][0].split()
     assert settings["MemoryDenyWriteExecute"] == ["no"]  # numba writes machine code
+    # a stop while airborne lands first: systemd must not kill the daemon during that wait
+    stop_s = float(settings["TimeoutStopSec"][0].removesuffix("s"))
+    assert stop_s >= FlightConfig().stop_land_timeout_s + 10.0
 
 
 def test_kernels_are_cached_where_numba_cache_dir_points(tmp_path: Path) -> None:

@@ -67,6 +67,7 @@ class Reason(enum.IntEnum):
     BUSY = 7  # another command is being executed
     BAD_ARGUMENT = 8
     INTERNAL = 9
+    STOPPING = 10  # the daemon is stopping: it lands and takes no new flight command
 
 
 @dataclass(frozen=True, slots=True)

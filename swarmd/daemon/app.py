@@ -82,7 +82,8 @@ class Daemon:
                 report_t, report_cpu = now, cpu
 
     async def run(self, *, install_signals: bool = True) -> int:
-        """Run until SIGTERM/SIGINT (or :meth:`stop`); returns the exit code."""
+        """Run until SIGTERM/SIGINT (or :meth:`stop`); returns the exit code. The first signal
+        lands an airborne drone before stopping, a second one stops at once."""
         loop = asyncio.get_running_loop()
         if install_signals:
             for sig in (signal.SIGTERM, signal.SIGINT):
@@ -101,9 +102,12 @@ class Daemon:
         return code
 
     def _signalled(self, sig: signal.Signals) -> None:
-        log.info("daemon.signal", signal=sig.name)
+        log.info("daemon.signal", signal=sig.name, again=self.supervisor.stopping)
         self.stop()
 
-    def stop(self) -> None:
-        """Begin a graceful shutdown."""
-        self.supervisor.request_stop()
+    def stop(self, *, force: bool = False) -> None:
+        """Stop: an airborne drone lands first (the flight task's drain), then the tasks stop.
+        A second call, or ``force``, stops without waiting for the landing."""
+        if not self.supervisor.stopping and not force:
+            self.notifier.status("stopping: landing first if airborne")
+        self.supervisor.request_stop(force=force)

@@ -393,6 +393,8 @@ def build_drone(
             stall_timeout_s=stall_limit_s(1.0 / cfg.flight.setpoint_rate_hz, 2.0)
             + cfg.flight.command_timeout_s,
             watchdog=True,
+            drain=flight.land_before_stop,
+            drain_timeout_s=cfg.flight.stop_land_timeout_s,
         ),
         *vision_specs,
     ]

@@ -20,6 +20,10 @@ commanded yaw, then holds the position where it stopped (zero velocity without u
 with PX4 not in OFFBOARD (a failsafe before or while it was being entered) it lands, or is
 landed at once when disarmed on the ground. The hold state is reset on every phase change.
 
+A daemon stop while airborne lands first (:meth:`FlightTask.land_before_stop`, the task's drain):
+every task keeps running, so PX4's AUTO.LAND still gets our external-vision odometry, and new
+flight commands are refused (``stopping``) until the daemon exits.
+
 "Own VIO" is always :func:`swarmd.runtime.state.usable_vio`: fresh, not ``LOST``, finite.
 Usable own VIO goes to PX4 as external-vision odometry on the same tick.
 """
@@ -172,6 +176,7 @@ class FlightTask:
         self._takeoff_target_z: float | None = None
         self.formation: FormationOrder | None = None
         self._last_reason = "start"
+        self._stopping = False  # the daemon is stopping: land, take no new flight command
 
     # -- helpers -------------------------------------------------------------------------------
     @property
@@ -284,6 +289,9 @@ class FlightTask:
         cmd = _COMMANDS.get(req.command)
         if cmd is None:
             await self._ack(req, now, False, f"unknown command {req.command!r}", "bad_argument")
+            return
+        if self._stopping and cmd != Command.LAND:
+            await self._ack(req, now, False, "the daemon is stopping", "stopping")
             return
         refused = self.machine.refusal(cmd)
         if refused is not None:
@@ -535,8 +543,27 @@ class FlightTask:
             return False
         return True
 
+    async def land_before_stop(self) -> None:
+        """The drain of a daemon stop: an airborne drone lands, and this returns once it is down
+        or PX4 is unreachable (the supervisor bounds the wait by ``flight.stop_land_timeout_s``)."""
+        self._stopping = True
+        if self.phase.airborne:
+            log.warning("flight.landing_before_stop", phase=self.phase.value)
+            try:
+                self.events.put_nowait(InternalEvent(Event.DAEMON_STOP, "daemon stopping"))
+            except asyncio.QueueFull:  # a full queue is fault events; land from here directly
+                self.machine.event(Event.DAEMON_STOP, self.clock.now(), "daemon stopping")
+        period = 1.0 / self.cfg.flight.setpoint_rate_hz
+        while self.phase.airborne:
+            if not self.autopilot.status().connected:  # nothing to wait for, nobody to feed
+                log.error("flight.stop_without_px4", phase=self.phase.value)
+                return
+            await self.clock.sleep(period)
+        log.info("flight.landed_before_stop", phase=self.phase.value)
+
     async def _on_stop(self, now: float) -> None:
-        """Daemon shutdown: airborne drones are told to land (PX4 keeps flying the landing)."""
+        """Shutdown of a drone still airborne (a forced stop, or a landing past its drain
+        timeout): PX4 is told to land and keeps flying the landing on its own."""
         if self.phase.airborne and not (
             self.phase == Phase.LANDING and self._land_sent_at is not None
         ):

@@ -129,7 +129,8 @@ class OperatorAck:
     command: str
     accepted: bool
     reason: str
-    code: str  # "ok" or why not: bad_phase, estimate_not_ready, vio_unhealthy, safety, bad_argument
+    #: "ok" or why not: bad_phase, estimate_not_ready, vio_unhealthy, safety, bad_argument, stopping
+    code: str
     phase: str
 
 

@@ -47,6 +47,13 @@ class FlightConfig(Section):
         True, description="require EKF2_EV_CTRL to fuse vision position+velocity (T265 on PX4)"
     )
     min_battery_pct: float = Field(30.0, ge=0, le=100, description="refuse take-off below, %")
+    stop_land_timeout_s: float = Field(
+        60.0,
+        gt=0,
+        description="a daemon stop while airborne lands first (odometry still streaming to PX4) "
+        "and waits this long for touch-down before stopping anyway; keep the systemd unit's "
+        "TimeoutStopSec above it, s",
+    )
     deadman_s: float | None = Field(
         0.5,
         gt=0,

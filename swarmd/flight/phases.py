@@ -12,6 +12,7 @@
     {taking_off, hold, formation} --hold--> hold
     {taking_off, hold, formation} --fault--> failsafe --(hold_before_land_s)--> landing
     failsafe --failsafe_land--> landing   (PX4 never flew our setpoints: not in OFFBOARD)
+    {taking_off, hold, formation, failsafe} --daemon_stop--> landing   (land before exiting)
     failsafe --landed--> landed           (failsafe before arming: nothing to land)
     initializing --init_failed--> idle
 
@@ -66,6 +67,7 @@ class Event(enum.Enum):
     NEIGHBOUR_FAULT = "neighbour_fault"
     AUTOPILOT_TOOK_OVER = "autopilot_took_over"
     FAILSAFE_LAND = "failsafe_land"
+    DAEMON_STOP = "daemon_stop"
     LANDED = "landed"
     FAULT = "fault"
 
@@ -113,6 +115,10 @@ _EVENT_RULES: dict[Event, tuple[frozenset[Phase], Phase]] = {
         Phase.LANDING,
     ),
     Event.FAILSAFE_LAND: (frozenset({Phase.FAILSAFE}), Phase.LANDING),
+    Event.DAEMON_STOP: (
+        frozenset({Phase.TAKING_OFF, Phase.HOLD, Phase.FORMATION, Phase.FAILSAFE}),
+        Phase.LANDING,
+    ),
     Event.LANDED: (frozenset({Phase.LANDING, Phase.TAKING_OFF, Phase.FAILSAFE}), Phase.LANDED),
 }
 

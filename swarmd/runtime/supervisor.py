@@ -15,6 +15,9 @@
 * A task that ends cancelled while the daemon runs (a cancellation from elsewhere) is a fault and
   restarts. The backoff (``restart_backoff_s``, doubling) starts over once a restarted task has
   run ``RESET_BACKOFF_AFTER_S`` without a fault.
+* A stop request first *drains*: every task keeps running and supervised while the specs'
+  ``drain`` coroutines run (the flight task lands the drone), each bounded by its
+  ``drain_timeout_s``. A second request, or ``request_stop(force=True)``, skips or ends the drain.
 * Shutdown is graceful, then forced: every task sees :attr:`TaskContext.stopping` set and gets
   ``graceful_s`` to return; whatever is left is cancelled and awaited for the rest of
   ``shutdown_s``. Tasks declared ``cancel_on_stop`` (readers and senders with nothing to finish)
@@ -37,7 +40,7 @@ from typing import Any
 
 import structlog
 
-from swarmd.runtime.clock import Clock, ticks
+from swarmd.runtime.clock import Clock, ticks, wait_for
 
 log = structlog.get_logger(__name__)
 
@@ -138,6 +141,10 @@ class TaskSpec:
     cancel_on_stop: bool = False
     #: While it is stalled the systemd watchdog is not pinged (the daemon is restarted).
     watchdog: bool = False
+    #: Awaited on a stop request before anything stops (e.g. land first), for at most
+    #: ``drain_timeout_s``; it must return once there is nothing left to do.
+    drain: Callable[[], Awaitable[None]] | None = None
+    drain_timeout_s: float = 0.0
 
 
 @dataclass
@@ -178,6 +185,7 @@ class Supervisor:
         self._entries: dict[str, _Entry] = {}
         self._order: list[str] = []
         self._stop = asyncio.Event()
+        self._drain_requested = False
         self._started = asyncio.Event()
 
     # -- declaration -------------------------------------------------------------------------
@@ -229,15 +237,23 @@ class Supervisor:
 
     @property
     def stopping(self) -> bool:
-        return self._stop.is_set()
+        """True once a stop was requested (draining or shutting down)."""
+        return self._drain_requested or self._stop.is_set()
 
     async def wait_started(self) -> None:
         """Wait until every task has been started once."""
         await self._started.wait()
 
-    def request_stop(self) -> None:
-        """Begin graceful shutdown (safe to call from a signal handler via ``call_soon``)."""
-        self._stop.set()
+    def request_stop(self, *, force: bool = False) -> None:
+        """Begin the drain, then the graceful shutdown; a second request (or ``force``) skips the
+        drain (safe to call from a signal handler via ``call_soon``)."""
+        drains = any(e.spec.drain is not None for e in self._entries.values())
+        if force or self._drain_requested or not drains:
+            if self._drain_requested and not self._stop.is_set():
+                log.warning("supervisor.drain_skipped", forced=force)
+            self._stop.set()
+        else:
+            self._drain_requested = True
 
     # -- running -----------------------------------------------------------------------------
     async def run(self) -> int:
@@ -246,19 +262,43 @@ class Supervisor:
             self._start(self._entries[name])
         self._started.set()
         log.info("supervisor.started", tasks=self._order)
+        drain: asyncio.Task[None] | None = None
         try:
             last = self.clock.now()
             async for _ in ticks(self.clock, self.check_period_s):
-                if self._stop.is_set():
+                if self._stop.is_set() or (drain is not None and drain.done()):
                     break
+                if self._drain_requested and drain is None:
+                    drain = asyncio.create_task(self._drain(), name="supervisor.drain")
                 now = self.clock.now()
                 if now - last > max(1.0, 20 * self.check_period_s):
                     self._clock_jumped(now - last)
                 last = now
                 await self._check()
         finally:
+            if drain is not None and not drain.done():
+                drain.cancel()
+                await asyncio.gather(drain, return_exceptions=True)
             await self._shutdown()
         return 0
+
+    async def _drain(self) -> None:
+        """Run every spec's ``drain`` at once, each under its own deadline; failures are logged."""
+        specs = [e.spec for e in self._entries.values() if e.spec.drain is not None]
+        t0 = self.clock.now()
+        log.info("supervisor.draining", tasks=[s.name for s in specs])
+
+        async def one(spec: TaskSpec) -> None:
+            assert spec.drain is not None
+            try:
+                await wait_for(self.clock, spec.drain(), spec.drain_timeout_s)
+            except TimeoutError:
+                log.error("supervisor.drain_timeout", task=spec.name, after_s=spec.drain_timeout_s)
+            except Exception as exc:  # a broken drain must not keep the daemon from stopping
+                log.exception("supervisor.drain_failed", task=spec.name, error=repr(exc))
+
+        await asyncio.gather(*(one(s) for s in specs))
+        log.info("supervisor.drained", seconds=round(self.clock.now() - t0, 3))
 
     def _clock_jumped(self, gap_s: float) -> None:
         """The clock leapt (a suspended machine, an adjusted clock): that is no task's stall."""

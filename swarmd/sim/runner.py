@@ -421,7 +421,7 @@ class Simulation:
         if not mission.done():
             mission.cancel()
         for d in self.drones:
-            d.daemon.stop()
+            d.daemon.stop(force=True)  # the run is over: no landing flown after it
         await self.clock.advance(0.2)
         await asyncio.gather(*daemons, return_exceptions=True)
         for t in background:

@@ -675,6 +675,11 @@ class SitlSwarm:
             )
         return result
 
+    def stop_daemon(self, i: int) -> None:
+        """SIGTERM daemon ``i`` without waiting (``systemctl stop``: it lands first if airborne)."""
+        self._stopped.add(self.daemons[i].name)
+        self.daemons[i].terminate()
+
     def kill_daemon(self, i: int) -> None:
         """SIGKILL daemon ``i`` (a crashed daemon: its autopilot must fall into failsafe)."""
         self._stopped.add(self.daemons[i].name)
