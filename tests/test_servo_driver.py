@@ -8,10 +8,13 @@ import math
 import os
 import tty
 from collections.abc import AsyncIterator
+from pathlib import Path
 
 import pytest
 
+from swarmd.config import load_config
 from swarmd.config.schema import ServoConfig, VisionConfig
+from swarmd.daemon.drivers import LazyServo
 from swarmd.runtime.clock import MonotonicClock, VirtualClock
 from swarmd.servo import protocol2
 from swarmd.servo.bus import DynamixelBus
@@ -28,6 +31,8 @@ from swarmd.servo.errors import (
 from swarmd.servo.link import SimulatedLink, open_serial_link
 from swarmd.servo.packets import StatusPacket
 from swarmd.servo.simulated import PtyServoPort, SimulatedServo, codec_for
+
+from .conftest import REPO
 
 RAD = math.radians
 
@@ -341,3 +346,46 @@ async def test_a_late_reply_on_the_simulated_link_does_not_shift_later_reads() -
         assert bus.health.timeouts == 1 and bus.health.stale_bytes > 0
     finally:
         runner.cancel()
+
+
+async def test_an_adapter_unplugged_while_idle_reconnects_with_typed_errors(
+    tmp_path: Path,
+) -> None:
+    """pyserial-asyncio closes the port when its reader sees the hang-up: the next transaction
+    is a ServoLinkError (not a TypeError from the closed port), and the re-plugged adapter is
+    opened again."""
+    clock = MonotonicClock()
+    cfg = load_config(REPO / "configs" / "circle4.toml")
+    dev = tmp_path / "ttyServo"
+    cfg = cfg.model_copy(update={"vision": cfg.vision.model_copy(update={"servo_port": str(dev)})})
+    model = servo_model(cfg.drone(0).servo.model, cfg.vision.servo_protocol)
+
+    def plug() -> PtyServoPort:
+        port = PtyServoPort(SimulatedServo(model, servo_id=cfg.drone(0).servo.id), clock.now)
+        dev.unlink(missing_ok=True)
+        dev.symlink_to(port.slave_path)
+        port.start()
+        return port
+
+    port = plug()
+    lazy = LazyServo(cfg, 0, clock, retry_s=0.1)
+    try:
+        assert isinstance(await lazy.ping(), int)
+        port.close()  # unplugged while idle
+        await asyncio.sleep(0.05)
+        port = plug()
+        errors: list[BaseException] = []
+        state = None
+        for _ in range(20):
+            try:
+                state = await lazy.read_state()
+                break
+            except Exception as exc:
+                errors.append(exc)
+                await asyncio.sleep(0.05)
+        assert errors, "the unplug went unnoticed"
+        assert all(isinstance(e, ServoLinkError) for e in errors), errors
+        assert state is not None and math.isfinite(state.angle_rad)
+    finally:
+        await lazy.close()
+        port.close()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import os
+import termios
 from collections.abc import AsyncIterator, Callable, Iterator
 from pathlib import Path
 
@@ -286,3 +287,47 @@ async def test_a_long_frame_at_line_rate_is_not_given_up(module: PtyModule) -> N
         await until(lambda: len(got) == 2)
         assert [rx.frame for rx in got] == [big, nf3(1)]
         assert driver.health().decoder.drops[DropReason.STALLED] == 0
+
+
+class _StreamingModule:
+    """An in-memory LinkTrack streaming one Node_Frame3 every 20 ms of the virtual clock; the
+    first ``fail_opens`` opens fail as a port vanishing mid-open does (``termios.error``)."""
+
+    def __init__(self, clock: VirtualClock, fail_opens: int = 0) -> None:
+        self.clock, self.fail_opens, self.k = clock, fail_opens, 0
+
+    async def __call__(self, port: str, baud: int) -> tuple[ByteReader, ByteWriter]:
+        if self.fail_opens:
+            self.fail_opens -= 1
+            raise termios.error(5, "Input/output error")
+        return self, self  # type: ignore[return-value]
+
+    async def read(self, n: int = -1) -> bytes:
+        await self.clock.sleep(0.02)
+        self.k += 1
+        return encode_frame(nf3(self.k))
+
+    def write(self, data: bytes) -> None: ...
+
+    async def drain(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+async def test_a_port_failing_mid_open_is_retried_and_the_rate_window_stays_bounded() -> None:
+    clock = VirtualClock()
+    module = _StreamingModule(clock, fail_opens=2)
+    cfg = UwbConfig(port="/dev/flaky", reconnect_initial_s=0.1, reconnect_max_s=1.0)
+    driver = LinkTrackDriver(cfg, clock, opener=module, on_frame=lambda rx: None)
+    task = asyncio.create_task(driver.run())
+    await clock.run_until(600.0)  # ten minutes at 50 Hz, nobody asking for health()
+    assert not task.done()
+    assert driver._connects == 1 and driver._open_failures == 2
+    frames = driver._frames_total
+    assert frames >= 0.99 * 600 * 50
+    # the frame-rate window holds rate_window_s of reads, not the whole flight
+    assert len(driver._rate) <= cfg.rate_window_s / 0.02 + 2
+    assert driver.health().frame_rate_hz == pytest.approx(50.0, rel=0.02)
+    driver.stop()
+    await clock.advance(0.1)
+    await asyncio.wait_for(task, 1.0)

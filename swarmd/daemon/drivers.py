@@ -35,7 +35,7 @@ from swarmd.runtime.clock import Clock
 from swarmd.runtime.datums import VioSample
 from swarmd.runtime.supervisor import TaskContext, TaskSpec
 from swarmd.servo.driver import DynamixelServo, ServoState, open_servo
-from swarmd.servo.errors import ServoLinkError
+from swarmd.servo.errors import ServoError, ServoLinkError
 from swarmd.vision.task import Frame, OpenCvFrameSource
 
 log = structlog.get_logger(__name__)
@@ -104,8 +104,23 @@ class LazyServo:
         try:
             return await fn(servo)
         except ServoLinkError:
-            self._servo = None  # unplugged: open again later
+            await self._drop(servo)  # unplugged: open again later
             raise
+        except ServoError:
+            raise
+        except Exception as exc:  # the port broke in a way the bus could not classify
+            await self._drop(servo)
+            raise ServoLinkError(f"servo port failed: {exc!r}") from exc
+
+    async def _drop(self, servo: DynamixelServo) -> None:
+        self._servo = None
+        with contextlib.suppress(Exception):
+            await servo.bus.close()
+
+    async def close(self) -> None:
+        """Close the port if it is open (the daemon's exit)."""
+        if self._servo is not None:
+            await self._drop(self._servo)
 
     async def ping(self) -> int:
         return await self._call(lambda s: s.ping())
@@ -217,7 +232,8 @@ async def _open_flight(
     if daemon_needs_command_channel(cfg):
         p.command = await open_command_transport(cfg, clock)
         opened.closers.append(p.command.close)
-    p.servo = LazyServo(cfg, index, clock)
+    p.servo = servo = LazyServo(cfg, index, clock)
+    opened.closers.append(servo.close)
     p.frame_source = LazyFrameSource(cfg, index, clock)  # also with use_vision off: init needs it
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import termios
 from typing import Any, Protocol
 
 import serial_asyncio
@@ -60,6 +61,10 @@ class StreamLink:
         between. The reader's buffer has no public accessor; ``StreamReader.read`` resumes a
         transport paused for a full buffer, so emptying it here is safe.
         """
+        if self._writer.transport.is_closing() or (
+            self._serial is not None and not self._serial.is_open
+        ):  # pyserial-asyncio closes the port when its reader sees the hang-up (unplugged)
+            raise ServoLinkError("servo serial port closed")
         n = 0
         buf = getattr(self._reader, "_buffer", None)
         if isinstance(buf, bytearray) and buf:
@@ -83,7 +88,7 @@ async def open_serial_link(port: str, baud: int) -> StreamLink:
     """Open ``port`` at ``baud`` 8N1 (the Dynamixel line format) as a :class:`StreamLink`."""
     try:
         reader, writer = await serial_asyncio.open_serial_connection(url=port, baudrate=baud)
-    except OSError as exc:  # serial.SerialException is an OSError
+    except (OSError, termios.error) as exc:  # SerialException is an OSError; termios.error not
         raise ServoLinkError(f"cannot open servo port {port}: {exc}") from exc
     return StreamLink(reader, writer)
 

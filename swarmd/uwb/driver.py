@@ -23,6 +23,7 @@ from __future__ import annotations
 import asyncio
 import collections
 import contextlib
+import termios
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any, Protocol
@@ -165,7 +166,7 @@ class LinkTrackDriver:
         while not self._stopping.is_set():
             try:
                 reader, writer = await self._opener(self._cfg.port, self._cfg.baud)
-            except OSError as exc:
+            except (OSError, termios.error) as exc:  # termios.error is no OSError
                 self._open_failures += 1
                 log.warning("uwb_open_failed", port=self._cfg.port, error=str(exc), retry_s=delay)
                 if await self._pause(delay):
@@ -261,7 +262,10 @@ class LinkTrackDriver:
             stamps = [t] * len(frames)
         self._frames_total += len(frames)
         self._last_frame_t = stamps[-1]
-        self._rate.append((t, len(frames)))
+        rate = self._rate
+        rate.append((t, len(frames)))
+        while rate[0][0] < t - self._cfg.rate_window_s:  # bounded whether or not health() runs
+            rate.popleft()
         on_frame = self._on_frame
         for ts, frame in zip(stamps, frames, strict=True):
             rx = ReceivedFrame(ts, frame)
