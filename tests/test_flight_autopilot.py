@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from collections.abc import Awaitable
+import asyncio
+import socket
+import time
+from collections.abc import Awaitable, Callable
+from typing import TypeVar
 
 import numpy as np
 import pytest
@@ -11,12 +15,14 @@ from swarmd.control.config import SafetyConfig
 from swarmd.daemon.ports import AutopilotError
 from swarmd.flight.autopilot import MavsdkAutopilot
 from swarmd.flight.config import FlightConfig
-from swarmd.flight.link import LandedState
-from swarmd.runtime.clock import MonotonicClock
+from swarmd.flight.errors import CommandDeniedError
+from swarmd.flight.link import LandedState, Px4Link
+from swarmd.runtime.clock import MonotonicClock, wait_for
 from swarmd.runtime.datums import Setpoint
 from tests.sitl_fixtures import rig
 
 CLOCK = MonotonicClock()
+T = TypeVar("T")
 
 
 async def test_autopilot_port_flies_a_short_offboard_hop() -> None:
@@ -85,3 +91,125 @@ async def test_autopilot_port_flies_a_short_offboard_hop() -> None:
                 )
         finally:
             await ap.close()
+
+
+def _udp_port_bindable(port: int) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind(("127.0.0.1", port))
+        except OSError:
+            return False
+        return True
+
+
+async def test_a_connect_cut_by_a_deadline_leaves_no_connection_behind() -> None:
+    """The flight task's deadline on connect() (PX4 not booted yet) cancels it: the MAVSDK
+    connection it added is removed, so the retries never stack readers on one port."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    link = Px4Link(FlightConfig(connect_timeout_s=2.0), f"udpin://127.0.0.1:{port}", CLOCK)
+    try:
+        for _ in range(2):
+            with pytest.raises(TimeoutError):
+                await wait_for(CLOCK, link.connect(), 0.5)
+            assert _udp_port_bindable(port), "the timed-out connection still holds the port"
+    finally:
+        await link.close()
+
+
+class _SlowAckPx4:
+    """The parts of ``Px4Link`` that ``MavsdkAutopilot`` commands use, shaped like MAVSDK's
+    offboard plugin: ``start()`` waits ``ack_s`` for PX4's ACK (a lost first ACK: MAVSDK retries
+    after 0.5 s) and is refused NO_SETPOINT_SET when a non-OFFBOARD heartbeat has reset the
+    plugin since the last ``set_*()`` call (``offboard_impl.cpp``)."""
+
+    def __init__(self, ack_s: float, heartbeat_resets: int = 0) -> None:
+        self.ack_s, self.heartbeat_resets = ack_s, heartbeat_resets
+        self.offboard = self
+        self.setpoint_set = False
+        self.released = 0
+        self.starts = 0
+
+    async def connect(self) -> None: ...
+
+    async def close(self) -> None: ...
+
+    async def get_param(self, name: str, is_int: bool) -> float:
+        return 0.0
+
+    async def call(self, make: Callable[[], Awaitable[T]], operation: str, **_: object) -> T:
+        try:
+            return await make()
+        except CommandDeniedError:
+            raise
+        except Exception as exc:  # as Px4Link.call maps MAVSDK's errors
+            raise CommandDeniedError(str(exc), operation=operation) from exc
+
+    async def set_position_velocity_acceleration_ned(self, *_: object) -> None:
+        self.setpoint_set = True
+
+    async def start(self) -> None:
+        self.starts += 1
+        if self.heartbeat_resets:
+            self.heartbeat_resets -= 1
+            self.setpoint_set = False
+        if not self.setpoint_set:
+            raise CommandDeniedError("offboard start: NO_SETPOINT_SET", result="NO_SETPOINT_SET")
+        await asyncio.sleep(self.ack_s)
+
+    def release_offboard(self) -> None:
+        self.released += 1
+
+
+def _with_link(link: _SlowAckPx4, deadman_s: float = 0.3) -> MavsdkAutopilot:
+    ap = MavsdkAutopilot(FlightConfig(deadman_s=deadman_s), SafetyConfig(), "fake://", CLOCK)
+    ap.link = link  # type: ignore[assignment]
+    return ap
+
+
+HOVER = Setpoint(0.0, "test", np.zeros(3), np.zeros(3), 0.0)
+
+
+async def test_the_deadman_waits_out_a_slow_offboard_ack_but_trips_on_a_stalled_loop() -> None:
+    link = _SlowAckPx4(ack_s=1.0)
+    ap = _with_link(link)
+    await ap.connect()
+    try:
+        await ap.send_setpoint(HOVER)  # streaming: the deadman is armed
+        await ap.start_offboard()  # 1 s waiting for the ACK, over three deadman timeouts
+        assert link.released == 0, "the deadman released the plugin under start()"
+        await ap.send_setpoint(HOVER)
+        time.sleep(0.6)  # noqa: ASYNC251  (a stalled event loop: nothing on it runs)
+        await asyncio.sleep(0.1)
+        assert link.released == 1
+    finally:
+        await ap.close()
+
+
+async def test_a_reconnect_gets_a_working_deadman() -> None:
+    link = _SlowAckPx4(ack_s=0.0)
+    ap = _with_link(link)
+    await ap.connect()
+    await ap.close()
+    await ap.connect()  # a thread runs once: the old one cannot be started again
+    try:
+        await ap.send_setpoint(HOVER)
+        time.sleep(0.6)  # noqa: ASYNC251  (the stall the deadman is for)
+        await asyncio.sleep(0.1)
+        assert link.released == 1
+    finally:
+        await ap.close()
+
+
+async def test_offboard_start_refused_no_setpoint_set_resends_the_setpoint_and_succeeds() -> None:
+    link = _SlowAckPx4(ack_s=0.0, heartbeat_resets=1)
+    ap = _with_link(link, deadman_s=5.0)
+    await ap.connect()
+    try:
+        await ap.send_setpoint(HOVER)
+        sent = ap.setpoints_sent
+        await ap.start_offboard()
+        assert link.starts == 2 and ap.setpoints_sent == sent + 1
+    finally:
+        await ap.close()

@@ -22,6 +22,7 @@ from swarmd.control.formation import airborne_starts_ned
 from swarmd.daemon.build import wire_ack
 from swarmd.daemon.controller_task import ControllerTask
 from swarmd.daemon.flight_task import FlightTask, InternalEvent
+from swarmd.daemon.odometry_task import OdometryTask
 from swarmd.daemon.ports import AutopilotError, AutopilotStatus
 from swarmd.daemon.state import DroneState, FrameOffset, OperatorAck, OperatorRequest
 from swarmd.flight.phases import Event, Phase
@@ -130,10 +131,12 @@ def _make_rig(cfg: SwarmConfig) -> Rig:
                 controller.step(now)
 
     ctx = TaskContext("flight", clock, stop)
+    odometry = OdometryTask(cfg, state, autopilot)
     tasks = [
         asyncio.create_task(world()),
         asyncio.create_task(control()),
         asyncio.create_task(flight.run(ctx)),
+        asyncio.create_task(odometry.run(TaskContext("odometry", clock, stop))),
     ]
     r = Rig(clock, state, flight, autopilot, vehicle, events, stop, tasks, vio_on, controller_on)
     _spy(r)
@@ -502,18 +505,23 @@ async def test_waiting_for_a_slow_px4_is_not_a_stall(cfg: SwarmConfig) -> None:
 async def test_a_stop_while_airborne_lands_first_with_odometry_streaming(rig: Rig) -> None:
     await _airborne(rig)
     odometry: list[float] = []
-    send = rig.autopilot.send_odometry
+    send, land = rig.autopilot.send_odometry, rig.autopilot.land
 
     async def send_odometry(vio: VioSample) -> None:
         odometry.append(rig.clock.now())
         await send(vio)
 
+    async def land_with_a_lost_ack() -> None:  # MAVSDK retries the command after 0.5 s
+        await rig.clock.sleep(0.7)
+        await land()
+
     rig.autopilot.send_odometry = send_odometry  # type: ignore[method-assign]
+    rig.autopilot.land = land_with_a_lost_ack  # type: ignore[method-assign]
     t0 = rig.clock.now()
     drain = asyncio.create_task(rig.flight.land_before_stop())
     await rig.clock.advance(0.05)
     assert rig.phase() == Phase.LANDING
-    assert rig.calls["land"] and rig.calls["land"][-1] >= t0
+    await rig.clock.advance(0.7)
     ack = await rig.command("takeoff", 9)  # nothing new is flown while the daemon stops
     assert (ack.accepted, ack.code) == (False, "stopping")
     assert wire_ack(ack, rig.flight).reason == Reason.STOPPING  # what the operator is told
@@ -524,8 +532,9 @@ async def test_a_stop_while_airborne_lands_first_with_odometry_streaming(rig: Ri
     assert rig.vehicle.state.pos_ned[2] == pytest.approx(0.0, abs=0.02)
     landed_at = rig.flight.machine.history[-1].t
     streamed = [t for t in odometry if t0 <= t <= landed_at]
-    # the external-vision odometry went on at the setpoint rate down to touch-down
-    assert max(np.diff(streamed)) <= 1.0 / rig.flight.cfg.flight.setpoint_rate_hz + 1e-6
+    # the external-vision odometry went on at its rate down to touch-down, through the 0.7 s
+    # the flight task waited for land() (EKF2 drops vision after 0.4 s without)
+    assert max(np.diff(streamed)) <= 1.0 / rig.flight.cfg.flight.odometry_rate_hz + 1e-6
     assert streamed[-1] >= landed_at - 0.05
 
 

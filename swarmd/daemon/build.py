@@ -37,6 +37,7 @@ from swarmd.config import SwarmConfig
 from swarmd.daemon.controller_task import ControllerTask
 from swarmd.daemon.estimator_task import EstimatorTask
 from swarmd.daemon.flight_task import FlightTask, InternalEvent
+from swarmd.daemon.odometry_task import OdometryTask
 from swarmd.daemon.planner_task import Planner, PlannerTask
 from swarmd.daemon.ports import AutopilotPort, CameraPort, RangingPort, VioPort
 from swarmd.daemon.ranging_health import RangingHealth
@@ -345,6 +346,19 @@ def build_drone(
         # vio, ranging, camera and the links wait on their sensors: a silent sensor is stale data
         # (the flight task's business), not a stuck task; clock-driven tasks have stall limits
         TaskSpec("vio", vio_task, cancel_on_stop=True),
+        *(
+            []
+            if cfg.vio.backend == "px4"  # PX4 has its own odometry
+            else [
+                TaskSpec(
+                    "odometry",
+                    OdometryTask(cfg, state, ports.autopilot).run,
+                    after=("vio",),
+                    stall_timeout_s=stall_limit_s(1.0 / cfg.flight.odometry_rate_hz, 1.0),
+                    cancel_on_stop=True,
+                )
+            ]
+        ),
         TaskSpec("ranging", ranging_task, cancel_on_stop=True),
         TaskSpec(
             "ranging.health",

@@ -21,11 +21,12 @@ with PX4 not in OFFBOARD (a failsafe before or while it was being entered) it la
 landed at once when disarmed on the ground. The hold state is reset on every phase change.
 
 A daemon stop while airborne lands first (:meth:`FlightTask.land_before_stop`, the task's drain):
-every task keeps running, so PX4's AUTO.LAND still gets our external-vision odometry, and new
+every task keeps running, so PX4's AUTO.LAND still gets the external-vision odometry, and new
 flight commands are refused (``stopping``) until the daemon exits.
 
 "Own VIO" is always :func:`swarmd.runtime.state.usable_vio`: fresh, not ``LOST``, finite.
-Usable own VIO goes to PX4 as external-vision odometry on the same tick.
+The odometry PX4 fuses goes on its own task (:mod:`swarmd.daemon.odometry_task`), so no wait
+here for a PX4 command holds it up.
 """
 
 from __future__ import annotations
@@ -399,8 +400,6 @@ class FlightTask:
 
     async def _act(self, now: float, vio: VioSample | None) -> None:
         status = self.autopilot.status()
-        if vio is not None and status.connected and self.cfg.vio.backend != "px4":
-            await self._safe(self.autopilot.send_odometry(vio))  # px4 backend: PX4's own odometry
         if self.phase != self._acted_phase:  # a new phase starts with no hold and no land sent
             self._acted_phase = self.phase
             self._hold_ned = None

@@ -3,13 +3,14 @@
 A thin adapter over :class:`~swarmd.flight.link.Px4Link` (see :mod:`swarmd.daemon.ports`):
 
 * ``connect``: MAVSDK connection, first autopilot, telemetry, then the safety parameters
-  (written first if ``flight.set_params``);
+  (written first if ``flight.set_params``); again after a task restart, the same connection;
 * ``preflight_problems``: every reason from :mod:`swarmd.flight.readiness` (parameters, local
   position, home, pre-arm, landed state, battery), never global position;
 * ``send_setpoint``: ``set_position_velocity_acceleration_ned`` with NaN position (velocity +
   acceleration feed-forward, see :mod:`swarmd.flight.offboard`); a wall-clock
   :class:`~swarmd.flight.offboard.Deadman` releases MAVSDK's offboard plugin if the calls stop
-  (stalled loop), so MAVSDK's own 20 Hz re-sending cannot hide the stall from PX4;
+  (stalled loop), so MAVSDK's own 20 Hz re-sending cannot hide the stall from PX4; while a
+  command waits for its ACK (arm, OFFBOARD, land) the loop keeps the deadman quiet;
 * ``send_odometry``: the VIO as external-vision ODOMETRY (:mod:`swarmd.flight.odometry`), at
   most ``odometry_rate_hz``, never a sample twice, never a LOST one;
 * ``land``: AUTO.LAND, and the offboard plugin is released so nothing re-sends setpoints.
@@ -19,8 +20,10 @@ Every failure is an :class:`~swarmd.daemon.ports.AutopilotError` carrying PX4's/
 
 from __future__ import annotations
 
+import asyncio
 import math
 from collections.abc import Awaitable
+from typing import TypeVar
 
 import numpy as np
 import structlog
@@ -37,6 +40,7 @@ from swarmd.runtime.clock import Clock
 from swarmd.runtime.datums import Setpoint, VioSample, VioStatus
 
 log = structlog.get_logger(__name__)
+T = TypeVar("T")
 
 
 class MavsdkAutopilot:
@@ -47,9 +51,8 @@ class MavsdkAutopilot:
         self.safety = safety
         self.clock = clock
         self.link = Px4Link(flight, url, clock)
-        self._deadman: Deadman | None = None
-        if flight.deadman_s is not None:
-            self._deadman = Deadman(flight.deadman_s, self._deadman_trip)
+        self._deadman: Deadman | None = None  # a fresh thread per connect (threads run once)
+        self._last_sp: Setpoint | None = None
         self._last_odom_t = -math.inf
         self._last_odom_sample: VioSample | None = None
         self.setpoints_sent = 0
@@ -61,12 +64,14 @@ class MavsdkAutopilot:
             await ensure_params(self.link, self.cfg.model_copy(update={"check_params": False}))
         except FlightError as exc:
             raise AutopilotError(str(exc)) from exc
-        if self._deadman is not None and not self._deadman.is_alive():
+        if self.cfg.deadman_s is not None and self._deadman is None:
+            self._deadman = Deadman(self.cfg.deadman_s, self._deadman_trip)
             self._deadman.start()
 
     async def close(self) -> None:
         if self._deadman is not None:
             self._deadman.stop()
+            self._deadman = None
         await self.link.close()
 
     async def preflight_problems(self) -> list[str]:
@@ -78,21 +83,24 @@ class MavsdkAutopilot:
         return problems + check_state(self.link.telemetry, self.clock.now(), self.cfg)
 
     async def arm(self) -> None:
-        await self._do(self.link.arm(), "arm")
+        await self._do(self._loop_alive_during(self.link.arm()), "arm")
 
     async def start_offboard(self) -> None:
         for attempt in range(3):
             try:
-                await self.link.call(lambda: self.link.offboard.start(), "offboard start")
+                await self._loop_alive_during(
+                    self.link.call(lambda: self.link.offboard.start(), "offboard start")
+                )
                 return
             except CommandDeniedError as exc:
-                # MAVSDK forgets its setpoint between our calls when a non-OFFBOARD heartbeat
-                # lands in between (offboard_impl.cpp process_heartbeat): retry only that
-                if exc.result != "NO_SETPOINT_SET" or attempt == 2:
+                # MAVSDK forgets its setpoint when a non-OFFBOARD heartbeat lands between our
+                # calls (offboard_impl.cpp process_heartbeat) and only a set_*() call sets one
+                # again: retry that case, with the last setpoint sent once more
+                if exc.result != "NO_SETPOINT_SET" or attempt == 2 or self._last_sp is None:
                     raise AutopilotError(f"PX4 refused OFFBOARD: {exc}") from exc
             except FlightError as exc:
                 raise AutopilotError(str(exc)) from exc
-            await self.clock.sleep(1.0 / self.cfg.setpoint_rate_hz)
+            await self.send_setpoint(self._last_sp)
 
     async def send_setpoint(self, sp: Setpoint) -> None:
         vel = np.asarray(sp.vel_ned, dtype=np.float64)
@@ -109,6 +117,7 @@ class MavsdkAutopilot:
             "setpoint",
         )
         self.setpoints_sent += 1
+        self._last_sp = sp
         if self._deadman is not None:
             self._deadman.beat()
 
@@ -133,7 +142,7 @@ class MavsdkAutopilot:
         if self._deadman is not None:
             self._deadman.disarm()
         try:
-            await self._do(self.link.land(), "land")
+            await self._do(self._loop_alive_during(self.link.land()), "land")
         finally:
             self.link.release_offboard()
 
@@ -163,6 +172,25 @@ class MavsdkAutopilot:
             raise AutopilotError(str(exc)) from exc
         except FlightError as exc:
             raise AutopilotError(f"{what}: {exc}") from exc
+
+    async def _loop_alive_during(self, aw: Awaitable[T]) -> T:
+        """Await a PX4 command (which may wait seconds for its ACK) while the event loop tells
+        the deadman it is alive: a command in flight is no stalled loop, and the deadman must not
+        release the offboard plugin under it. A stalled loop stops these beats too."""
+        deadman = self._deadman
+        if deadman is None:
+            return await aw
+
+        async def keep_alive() -> None:
+            while True:
+                deadman.keep_alive()
+                await self.clock.sleep(deadman.timeout_s / 4)
+
+        beats = asyncio.create_task(keep_alive())
+        try:
+            return await aw
+        finally:
+            beats.cancel()
 
     def _deadman_trip(self) -> None:
         self.link.release_offboard()  # thread-safe; PX4's offboard-loss failsafe takes over

@@ -165,26 +165,37 @@ class Px4Link:
     # ------------------------------------------------------------------ lifecycle
 
     async def connect(self) -> None:
-        """Open the connection, wait for the autopilot (``connect_timeout_s``), start telemetry."""
+        """Open the connection, wait for the autopilot (``connect_timeout_s``), start telemetry.
+
+        Once connected, a further call does nothing (the link re-adds a lost connection by
+        itself). A connect that fails or is cancelled (a caller's deadline) removes the
+        connection it added: MAVSDK accepts the same port twice, and two readers of one serial
+        device split its byte stream.
+        """
+        if self._system is not None:
+            return
         route_mavsdk_log()
         if self._mavsdk is None:
             config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
             self._mavsdk = Mavsdk(config)
         await self._add_connection()
-        system = await with_deadline(
-            self.clock,
-            self._mavsdk.first_autopilot(timeout_s=self.cfg.connect_timeout_s),
-            self.cfg.connect_timeout_s + 1.0,
-            "first_autopilot",
-        )
-        if system is None:
-            await self._remove_connection()  # a retried connect() must not stack connections
-            raise LinkLostError(
-                f"no autopilot on {self.url} within {self.cfg.connect_timeout_s:.1f} s",
-                operation="connect",
+        try:
+            system = await with_deadline(
+                self.clock,
+                self._mavsdk.first_autopilot(timeout_s=self.cfg.connect_timeout_s),
+                self.cfg.connect_timeout_s + 1.0,
+                "first_autopilot",
             )
-        self._system = system
-        self._system_id = await system.get_system_id()
+            if system is None:
+                raise LinkLostError(
+                    f"no autopilot on {self.url} within {self.cfg.connect_timeout_s:.1f} s",
+                    operation="connect",
+                )
+            system_id = await system.get_system_id()
+        except BaseException:
+            await self._remove_connection()
+            raise
+        self._system, self._system_id = system, system_id
         self._telemetry_plugin = TelemetryAsync(system)
         self._action = ActionAsync(system)
         self._param = ParamAsync(system)
@@ -234,6 +245,7 @@ class Px4Link:
             if plugin is not None:
                 plugin.destroy()
         self._telemetry_plugin = self._action = self._param = self._mocap = None
+        self._system = None
         if self._mavsdk is not None:
             self._mavsdk.destroy()
             self._mavsdk = None

@@ -228,6 +228,10 @@ class Deadman(threading.Thread):
         self._last = time.monotonic()
         self._armed = True
 
+    def keep_alive(self) -> None:
+        """The loop is alive but has nothing to send (awaiting a command): no trip, no arming."""
+        self._last = time.monotonic()
+
     def disarm(self) -> None:
         self._armed = False
 
@@ -288,6 +292,7 @@ class SetpointStreamer:
         """
         period = 1.0 / self.cfg.setpoint_rate_hz
         if self._deadman is not None and not self._deadman.is_alive():
+            self._deadman = Deadman(self._deadman.timeout_s, self._deadman_trip)  # runs once
             self._deadman.start()
         try:
             async for now in ticks(self.clock, period):
