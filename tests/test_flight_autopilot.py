@@ -15,7 +15,7 @@ from swarmd.control.config import SafetyConfig
 from swarmd.daemon.ports import AutopilotError
 from swarmd.flight.autopilot import MavsdkAutopilot
 from swarmd.flight.config import FlightConfig
-from swarmd.flight.errors import CommandDeniedError
+from swarmd.flight.errors import CommandDeniedError, LinkLostError
 from swarmd.flight.link import LandedState, Px4Link
 from swarmd.runtime.clock import MonotonicClock, wait_for
 from swarmd.runtime.datums import Setpoint
@@ -102,18 +102,22 @@ def _udp_port_bindable(port: int) -> bool:
         return True
 
 
-async def test_a_connect_cut_by_a_deadline_leaves_no_connection_behind() -> None:
-    """The flight task's deadline on connect() (PX4 not booted yet) cancels it: the MAVSDK
-    connection it added is removed, so the retries never stack readers on one port."""
+async def test_connect_retries_never_stack_connections_on_one_port() -> None:
+    """PX4 not booted yet: the flight task's deadline cuts connect() (a cancellation), or the
+    wait for an autopilot times out (a failure). Each retry starts with the port free, so MAVSDK
+    never holds two readers of it."""
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    link = Px4Link(FlightConfig(connect_timeout_s=2.0), f"udpin://127.0.0.1:{port}", CLOCK)
+    link = Px4Link(FlightConfig(connect_timeout_s=0.5), f"udpin://127.0.0.1:{port}", CLOCK)
     try:
         for _ in range(2):
             with pytest.raises(TimeoutError):
-                await wait_for(CLOCK, link.connect(), 0.5)
-            assert _udp_port_bindable(port), "the timed-out connection still holds the port"
+                await wait_for(CLOCK, link.connect(), 0.3)  # cut: MAVSDK's add_any_connection
+            # would bind the port a second time here if the cut attempt's connection were kept
+            with pytest.raises(LinkLostError, match="no autopilot"):
+                await link.connect()  # removed the cut one first, and its own on failing
+            assert _udp_port_bindable(port), "a failed connect left its connection behind"
     finally:
         await link.close()
 

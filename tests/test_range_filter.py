@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 from pydantic import ValidationError
 
 from swarmd.estimation import RangeFilter, RangeFilterConfig
+from swarmd.estimation.range_filter import _endpoint_coeffs
 
 DT = 0.04  # 25 Hz, the LinkTrack broadcast rate
 
@@ -186,3 +187,13 @@ def test_isolated_spikes_never_move_a_constant_range(
             assert out.filtered_m == pytest.approx(level, abs=1e-9)
         if dk != level:
             assert out.outlier
+
+
+@pytest.mark.parametrize("window", [3, 5, 9, 15, 31])
+@pytest.mark.parametrize("polyorder", [0, 1, 2, 3])
+def test_end_point_coefficients_are_scipys(window: int, polyorder: int) -> None:
+    if polyorder >= window:
+        pytest.skip("polyorder must be below the window")
+    ours = _endpoint_coeffs(window, polyorder)
+    theirs = scipy.signal.savgol_coeffs(window, polyorder, pos=window - 1, use="dot")
+    np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-10)  # two lstsq roundings

@@ -29,7 +29,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-import scipy.signal
 import structlog
 from numpy.typing import NDArray
 
@@ -60,10 +59,13 @@ _REJECTED = RangeFilterOutput(None, True)
 
 @lru_cache(maxsize=64)
 def _endpoint_coeffs(window: int, polyorder: int) -> NDArray[np.float64]:
-    """Savitzky-Golay coefficients for the newest sample of a regular window (causal end point)."""
-    coeffs: NDArray[np.float64] = scipy.signal.savgol_coeffs(
-        window, polyorder, pos=window - 1, use="dot"
-    )
+    """Savitzky-Golay coefficients for the newest sample of a regular window (causal end point):
+    the value at ``u = 0`` of the least-squares polynomial through ``u = -1 .. 0`` (W samples), the
+    first row of ``pinv(V)`` -- ``scipy.signal.savgol_coeffs(W, p, pos=W-1, use="dot")``, without
+    importing ``scipy.signal`` (most of a second of the daemon's start-up)."""
+    u = (np.arange(window, dtype=np.float64) - (window - 1)) / max(1, window - 1)  # conditioning
+    vander = np.vander(u, polyorder + 1, increasing=True)
+    coeffs: NDArray[np.float64] = np.linalg.pinv(vander)[0].copy()
     coeffs.setflags(write=False)
     return coeffs
 

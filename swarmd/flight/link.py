@@ -168,9 +168,10 @@ class Px4Link:
         """Open the connection, wait for the autopilot (``connect_timeout_s``), start telemetry.
 
         Once connected, a further call does nothing (the link re-adds a lost connection by
-        itself). A connect that fails or is cancelled (a caller's deadline) removes the
-        connection it added: MAVSDK accepts the same port twice, and two readers of one serial
-        device split its byte stream.
+        itself). MAVSDK accepts the same port twice, and two readers of one serial device split
+        its byte stream, so an attempt never leaves its connection to the next: a failed one
+        removes it, a cancelled one (a caller's deadline, a stop) leaves it for the next attempt
+        to remove first -- no MAVSDK call is awaited under a cancellation.
         """
         if self._system is not None:
             return
@@ -178,6 +179,7 @@ class Px4Link:
         if self._mavsdk is None:
             config = Configuration.create_with_component_type(ComponentType.COMPANION_COMPUTER)
             self._mavsdk = Mavsdk(config)
+        await self._remove_connection()  # a cancelled attempt's
         await self._add_connection()
         try:
             system = await with_deadline(
@@ -192,6 +194,8 @@ class Px4Link:
                     operation="connect",
                 )
             system_id = await system.get_system_id()
+        except asyncio.CancelledError:
+            raise
         except BaseException:
             await self._remove_connection()
             raise
