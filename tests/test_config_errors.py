@@ -150,6 +150,24 @@ MISTAKES: list[Any] = [
     ("formation bigger than the geofence", formation(size_m=3.9),
      ["formation: spans N -3.90..3.90 m, E -3.90..3.90 m, outside the geofence N -4.00..4.00 m, "
       "E -4.00..4.00 m (with 0.25 m margin)"]),
+    # what would only fail on the drone
+    ("dictionary name with a typo", put("vision.dictionary", "DICT_4X4_5O"),
+     ["vision.dictionary: unknown ArUco dictionary 'DICT_4X4_5O'"]),
+    ("marker id beyond the dictionary", put("drones.3.marker_id", 77),
+     ["drones[3].marker_id 77 is not in DICT_4X4_50 (ids 0..49)"]),
+    ("mavlink url without a scheme", put("drones.0.mavlink_url", "localhost"),
+     ["drones[0].mavlink_url 'localhost' is not a MAVSDK URL (udpin://host:port, udpout://, "
+      "tcpin://, tcpout://, serial:///dev/ttyX:baud)"]),
+    ("AX servo on the protocol 2.0 bus", put("drones.1.servo", {"model": "ax"}),
+     ["drones[1].servo.model 'ax': AX-series servos speak protocol 1.0 only (set servo_protocol "
+      "= 1)"]),
+    ("unicast address as the multicast group", put("comms", {"transport": "udp", "udp_group": "10.0.0.1"}),
+     ["comms.udp_group 10.0.0.1 is not a multicast address"]),
+    ("interface by name", put("comms", {"transport": "udp", "udp_interface": "wlan0"}),
+     ["comms.udp_interface 'wlan0' is not an IP address"]),
+    ("take-off above the geofence", put("flight.takeoff_altitude_m", 10.0),
+     ["flight.takeoff_altitude_m 10.0 m is outside the geofence (down -3.00..0.50 m, 0.2 m "
+      "margin): the take-off could never end"]),
     ("start position with two numbers", put("drones.0.start_ned", [-1.5, -1.5]),
      ["drones[0].start_ned: expected 3 numbers [north, east, down], got 2"]),
     ("start position with one number", put("drones.1.start_ned", [0.5]),

@@ -10,6 +10,9 @@ from typing import Any
 import pytest
 
 from swarmd.cli.main import main
+from swarmd.cli.operator import format_acks
+from swarmd.comms.messages import Ack, CommandKind, Reason
+from swarmd.config import load_config
 
 
 def write(tmp_path: Path, data: dict[str, Any]) -> Path:
@@ -105,3 +108,26 @@ def test_an_unknown_log_level_is_a_usage_error_not_a_traceback(
     assert exit_info.value.code == 2
     err = capsys.readouterr().err
     assert "invalid choice: 'verbose'" in err and "Traceback" not in err
+
+
+def test_formation_start_above_the_safety_speed_is_refused_before_sending(
+    circle4_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(["formation", "start", "--config", str(circle4_path), "--speed", "4.9"])
+    assert code == 2
+    assert "--speed 4.9: above safety.max_speed_mps 2.5 m/s" in capsys.readouterr().err
+
+
+def test_refusals_say_why_in_words(circle4_path: Path) -> None:
+    cfg = load_config(circle4_path)
+    acks = {
+        0: Ack(0.0, 7, CommandKind.FORMATION_START, False, Reason.BAD_PHASE, "ready"),
+        1: Ack(0.0, 7, CommandKind.FORMATION_START, False, Reason.ESTIMATE_NOT_READY, "hold"),
+        2: Ack(0.0, 7, CommandKind.FORMATION_START, True, Reason.OK, "formation"),
+    }
+    text = format_acks(cfg, CommandKind.FORMATION_START, acks, [0, 1, 2, 3])
+    names = [cfg.drone(i).name for i in range(4)]
+    assert f"  {names[0]}: formation_start is not allowed in ready (only in hold)" in text
+    assert f"  {names[1]}: no fresh relative-position estimate yet" in text
+    assert f"  {names[2]}:" not in text.split("refused because:")[1]
+    assert "NO ANSWER" in text

@@ -116,3 +116,26 @@ def test_daemon_process_notifies_and_stops_on_sigterm_within_2s(
     assert elapsed < 2.0
     assert '"event": "supervisor.cancel"' not in stderr  # every task stopped without being forced
     assert '"event": "daemon.signal"' in stderr and '"drone": 1' in stderr
+
+
+def test_a_daemon_that_cannot_open_its_swarm_link_exits_with_one_clear_line(
+    tmp_path: Path, circle4_path: Path
+) -> None:
+    """A multicast link on an interface this host does not have (the network not up yet at
+    boot): exit 1 (systemd restarts it), the link named, no traceback."""
+    text = circle4_path.read_text()
+    assert "[comms]" not in text
+    config = tmp_path / "swarm.toml"
+    config.write_text(text + '\n[comms]\ntransport = "udp"\nudp_interface = "192.0.2.77"\n')
+    out = subprocess.run(
+        [sys.executable, "-m", "swarmd", "run", "--config", str(config), "--drone", "0"],
+        env={**os.environ, "SWARMD_KEY": "k" * 32},
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert out.returncode == 1, out.stderr
+    assert "Traceback" not in out.stderr
+    assert "cannot open the swarm link (udp multicast 239.255.42.99:47100 on 192.0.2.77)" in (
+        out.stderr + out.stdout
+    )

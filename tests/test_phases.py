@@ -46,7 +46,9 @@ def test_refusals_carry_the_reason() -> None:
     m = _airborne_holding()
     v = m.command(Command.TAKEOFF, 7.0)
     assert not v.accepted and "not allowed in hold" in v.reason
-    assert not m.command(Command.FORMATION_STOP, 7.0).accepted
+    # stopping a formation that is not flying: the drones already hold, which is what was asked
+    v = m.command(Command.FORMATION_STOP, 7.0)
+    assert (v.accepted, v.reason, m.phase) == (True, "already holding", Phase.HOLD)
 
 
 @pytest.mark.parametrize(

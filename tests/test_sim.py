@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from swarmd.cli import sim as sim_cli
 from swarmd.config import load_config
 from swarmd.sim.replay import replay
 from swarmd.sim.runner import SimOptions, SimReport, Simulation, run_simulation
@@ -106,3 +107,33 @@ def test_replay_cli_rejects_a_non_log(tmp_path: Path) -> None:
     assert out.returncode == 2
     assert "Traceback" not in out.stderr
     assert "not a readable MCAP log" in out.stderr
+
+
+@pytest.mark.parametrize(
+    ("args", "line"),
+    [
+        (["--speed", "3.0"], "formation.speed_mps 3.0 exceeds safety.max_speed_mps 2.5"),
+        (["--duration", "-5"], "formation.hold_s: Input should be greater than or equal to 0"),
+        (["--log", "/nonexistent/dir/f.mcap"], "--log /nonexistent/dir/f.mcap: no such directory"),
+    ],
+)
+def test_sim_options_that_cannot_run_are_one_line_each(args: list[str], line: str) -> None:
+    out = subprocess.run(
+        [sys.executable, "-m", "swarmd", "sim", str(REPO / "configs" / "circle4.toml"), *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert out.returncode == 2
+    assert "Traceback" not in out.stderr
+    assert line in out.stderr
+
+
+def test_a_mission_that_did_not_complete_says_where_each_drone_ended() -> None:
+    cfg = load_config(REPO / "configs" / "circle4.toml")
+    report = asyncio.run(Simulation(cfg, SimOptions(hold_s=1.0, max_sim_s=3.0)).run())
+    assert not report.completed
+    doc = json.loads(json.dumps(report.as_json(), allow_nan=False))  # strict JSON: no NaN
+    assert doc["rmse_x"] is None
+    text = sim_cli._summary(report)
+    assert "final phases:" in text and "drone 3: " in text

@@ -82,6 +82,12 @@ def _operate(args: argparse.Namespace) -> int:
         return 2
     if args.action_name == "start":
         speed = getattr(args, "speed", None) or 0.0
+        if speed > cfg.safety.max_speed_mps:  # every drone would refuse it: say so here
+            print(
+                f"--speed {speed:g}: above safety.max_speed_mps {cfg.safety.max_speed_mps:g} m/s",
+                file=sys.stderr,
+            )
+            return 2
         return run_command(cfg, CommandKind.FORMATION_START, args.drone, args.timeout, speed)
     return run_command(cfg, CommandKind.FORMATION_STOP, args.drone, args.timeout)
 

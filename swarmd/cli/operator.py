@@ -18,9 +18,10 @@ from typing import Any
 
 from swarmd.cli.config_cmd import load_or_report
 from swarmd.comms.command_channel import open_operator_link
-from swarmd.comms.messages import ALL_DRONES, Ack, CommandKind
+from swarmd.comms.messages import ALL_DRONES, Ack, CommandKind, Reason
 from swarmd.comms.operator import command_and_collect
 from swarmd.config import SecretError, SwarmConfig
+from swarmd.flight.phases import Command, Phase, PhaseMachine
 from swarmd.runtime.clock import MonotonicClock
 from swarmd.runtime.logging import configure_logging
 
@@ -127,8 +128,41 @@ def _cid() -> int:
     return secrets.randbits(32)
 
 
+#: What a refusal means for the operator (the drone's log has the details).
+_HINTS = {
+    Reason.ESTIMATE_NOT_READY: "no fresh relative-position estimate yet (still initializing?)",
+    Reason.VIO_UNHEALTHY: "its own VIO is not usable (T265 tracking?)",
+    Reason.SAFETY: "a pre-flight check failed (its log lists each one)",
+    Reason.BAD_ARGUMENT: "it refused the command's arguments (its log says why)",
+    Reason.STOPPING: "its daemon is stopping (it lands first, then exits)",
+    Reason.LOW_BATTERY: "battery below flight.min_battery_pct",
+    Reason.LINK_DEGRADED: "its links to the others are degraded",
+    Reason.BUSY: "another command is being executed",
+    Reason.INTERNAL: "an internal error (its log has the traceback)",
+}
+_KIND_COMMAND = {
+    CommandKind.TAKEOFF: Command.TAKEOFF,
+    CommandKind.FORMATION_START: Command.FORMATION_START,
+    CommandKind.FORMATION_STOP: Command.FORMATION_STOP,
+    CommandKind.LAND: Command.LAND,
+    CommandKind.HOLD: Command.HOLD,
+}
+
+
+def refusal_hint(kind: CommandKind, ack: Ack) -> str:
+    """Why ``ack`` refused ``kind``, in words: for a wrong phase, the phase machine's own reason
+    (the one the drone logged); else what the reason code means."""
+    cmd = _KIND_COMMAND.get(kind)
+    if ack.reason == Reason.BAD_PHASE and cmd is not None:
+        with contextlib.suppress(ValueError):
+            verdict = PhaseMachine(phase=Phase(ack.phase)).refusal(cmd)
+            if verdict is not None:
+                return verdict.reason
+    return _HINTS.get(ack.reason, ack.reason.name.lower())
+
+
 def format_acks(cfg: SwarmConfig, kind: CommandKind, acks: dict[int, Ack], expected: Any) -> str:
-    """One row per addressed drone."""
+    """One row per addressed drone, then one line per refusal saying why."""
     lines = [
         f"{kind.name.lower()}:",
         f"{'drone':<8} {'phase':<13} {'answer':<22} {'battery':>8} {'estimate':>9} {'link':>6}  position (NED, m)",
@@ -146,4 +180,9 @@ def format_acks(cfg: SwarmConfig, kind: CommandKind, acks: dict[int, Ack], expec
             f"{name:<8} {a.phase:<13} {answer:<22} {batt:>8} {a.estimate_quality:>9.2f} "
             f"{a.link_quality:>6.2f}  {pos}"
         )
-    return "\n".join(lines)
+    why = [
+        f"  {cfg.drone(i).name}: {refusal_hint(kind, a)}"
+        for i in expected
+        if (a := acks.get(i)) is not None and not a.accepted
+    ]
+    return "\n".join([*lines, *(["refused because:", *why] if why else [])])

@@ -8,9 +8,12 @@ import sys
 from pathlib import Path
 from typing import Any
 
+from pydantic import ValidationError
+
 from swarmd.cli.config_cmd import load_or_report
+from swarmd.config.loader import issues_from_validation
 from swarmd.runtime.logging import LOG_LEVELS, configure_logging
-from swarmd.sim.runner import SimOptions, SimReport, run_simulation
+from swarmd.sim.runner import SimOptions, SimReport, configure, run_simulation
 
 
 def register(sub: Any) -> None:
@@ -29,7 +32,12 @@ def register(sub: Any) -> None:
     )
     p.add_argument("config", help="swarm config TOML")
     p.add_argument("--speed", type=float, help="formation speed, m/s (default: the config's)")
-    p.add_argument("--duration", type=float, help="time at full speed in formation, s")
+    p.add_argument(
+        "--duration",
+        type=float,
+        help="time at full speed in formation (formation.hold_s), s; a translating formation "
+        "(formation.path_length_m > 0) flies its path instead",
+    )
     p.add_argument("--vision", choices=["active", "fixed"], help="camera pointing mode")
     p.add_argument("--no-uwb", action="store_true", help="ablation: do not fuse UWB ranges")
     p.add_argument("--no-vision", action="store_true", help="ablation: do not fuse detections")
@@ -93,6 +101,11 @@ def _summary(r: SimReport) -> str:
     ]
     if r.faults:
         lines += ["", "task faults:", *[f"  {x}" for x in r.faults]]
+    if not r.completed:  # where each drone ended, and why it got there
+        lines += ["", "final phases:"]
+        for i, history in enumerate(r.phases):
+            t, phase, reason = history[-1] if history else (0.0, "idle", "never left idle")
+            lines.append(f"  drone {i}: {phase} since {t:.1f} s ({reason})")
     return "\n".join(lines)
 
 
@@ -102,6 +115,21 @@ def _run(args: argparse.Namespace) -> int:
         return 2
     configure_logging(fmt="console" if sys.stderr.isatty() else "json", level=args.log_level)
     opts = _options(args)
+    try:
+        configure(cfg, opts)  # what the options make of the config, checked before any run
+    except ValidationError as exc:
+        for issue in issues_from_validation(exc):
+            print(f"{args.config} with these options: {issue}", file=sys.stderr)
+        return 2
+    if args.duration is not None and cfg.formation.path_length_m > 0:
+        print(
+            f"note: --duration has no effect on {args.config}: its formation translates "
+            f"{cfg.formation.path_length_m:g} m (formation.path_length_m) instead of holding",
+            file=sys.stderr,
+        )
+    if args.log is not None and not Path(args.log).resolve().parent.is_dir():
+        print(f"--log {args.log}: no such directory", file=sys.stderr)
+        return 2
     if args.sweep:
         from swarmd.sim.sweep import aggregate, format_table, progress_bar, run_sweep
 

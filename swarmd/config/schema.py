@@ -6,8 +6,11 @@ and performs the cross-section checks (unique ids, formation inside the geofence
 
 from __future__ import annotations
 
+import contextlib
+import ipaddress
 import math
 import os
+import re
 from pathlib import Path
 
 import numpy as np
@@ -21,11 +24,13 @@ from swarmd.control.config import ControlConfig, FormationConfig, SafetyConfig
 from swarmd.estimation.config import EstimatorConfig
 from swarmd.flight.config import FlightConfig
 from swarmd.planning.config import GapConfig
+from swarmd.servo.control_table import servo_model
 from swarmd.sim.config import SimConfig
 from swarmd.sitl.config import SitlConfig
 from swarmd.uwb.config import UwbConfig
 from swarmd.vio.config import VioConfig
 from swarmd.vision.config import CameraConfig, ServoConfig, VisionConfig
+from swarmd.vision.markers import aruco_dictionary
 
 
 class SecretError(Exception):
@@ -142,6 +147,7 @@ class SwarmConfig(Section):
             )
         errors += _formation_errors(self)
         errors += _rate_errors(self)
+        errors += _device_errors(self)
         top = self.comms.udp_port + len(self.drones)  # unicast: drone i on +i, the operator on +N
         if self.comms.transport == "udp" and self.comms.udp_mode == "unicast" and top > 65535:
             errors.append(
@@ -151,6 +157,60 @@ class SwarmConfig(Section):
         if errors:
             raise ValueError("; ".join(errors))
         return self
+
+
+#: MAVSDK's connection URL forms (``CliArg``): network ``udp(in|out)``/``tcp(in|out)`` with a
+#: host and port (``udp``/``tcp`` are MAVSDK 1's names), or a serial device with an optional baud.
+_MAVLINK_URL = re.compile(
+    r"^(?:(?:udpin|udpout|udp|tcpin|tcpout|tcp)://[^:/\s]+:\d{1,5}"
+    r"|serial(?:_flowcontrol)?:///?[^:\s]+(?::\d+)?)$"
+)
+
+
+def _device_errors(cfg: SwarmConfig) -> list[str]:
+    """What would only fail on the drone, at run time: the marker dictionary and ids, the MAVSDK
+    URLs, the servo model against the bus protocol, the UDP addresses, the take-off height."""
+    errors: list[str] = []
+    try:
+        size = aruco_dictionary(cfg.vision.dictionary).bytesList.shape[0]
+    except ValueError as exc:
+        errors.append(f"vision.dictionary: {exc}")
+    else:
+        errors += [
+            f"drones[{d.index}].marker_id {d.marker_id} is not in {cfg.vision.dictionary} "
+            f"(ids 0..{size - 1})"
+            for d in cfg.drones
+            if d.marker_id >= size
+        ]
+    for d in cfg.drones:
+        if not _MAVLINK_URL.match(d.mavlink_url):
+            errors.append(
+                f"drones[{d.index}].mavlink_url {d.mavlink_url!r} is not a MAVSDK URL "
+                "(udpin://host:port, udpout://, tcpin://, tcpout://, serial:///dev/ttyX:baud)"
+            )
+        try:
+            servo_model(d.servo.model, cfg.vision.servo_protocol)
+        except ValueError as exc:
+            errors.append(f"drones[{d.index}].servo.model {d.servo.model!r}: {exc}")
+    c = cfg.comms
+    if c.transport == "udp":
+        for name, value in (("udp_group", c.udp_group), ("udp_interface", c.udp_interface)):
+            try:
+                ipaddress.ip_address(value)
+            except ValueError:
+                errors.append(f"comms.{name} {value!r} is not an IP address")
+        with contextlib.suppress(ValueError):
+            if c.udp_mode == "multicast" and not ipaddress.ip_address(c.udp_group).is_multicast:
+                errors.append(f"comms.udp_group {c.udp_group} is not a multicast address")
+    z = -cfg.flight.takeoff_altitude_m
+    g = cfg.safety.geofence
+    if not g.min_ned[2] + cfg.safety.geofence_margin_m <= z <= g.max_ned[2]:
+        errors.append(
+            f"flight.takeoff_altitude_m {cfg.flight.takeoff_altitude_m} m is outside the geofence "
+            f"(down {g.min_ned[2]:.2f}..{g.max_ned[2]:.2f} m, {cfg.safety.geofence_margin_m} m "
+            "margin): the take-off could never end"
+        )
+    return errors
 
 
 def _rate_errors(cfg: SwarmConfig) -> list[str]:

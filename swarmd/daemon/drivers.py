@@ -27,6 +27,7 @@ import structlog
 
 from swarmd.comms.command_channel import daemon_needs_command_channel, open_command_transport
 from swarmd.comms.factory import open_transport
+from swarmd.comms.transport import Transport
 from swarmd.comms.uwb import UwbTransport
 from swarmd.config import SwarmConfig
 from swarmd.daemon.build import DronePorts
@@ -40,6 +41,10 @@ from swarmd.vision.task import Frame, OpenCvFrameSource
 
 log = structlog.get_logger(__name__)
 _R = TypeVar("_R")
+
+
+class PortOpenError(Exception):
+    """A port the daemon cannot run without (the swarm link, the command channel) did not open."""
 
 
 @dataclass
@@ -189,8 +194,20 @@ async def _open_sitl(cfg: SwarmConfig, index: int, clock: Clock, opened: OpenedP
         drivers.servo,
         drivers.camera,
     )
-    p.radio = await open_transport(cfg, index, clock)
+    p.radio = await _open_udp_link(cfg, index, clock)
     opened.closers.append(p.radio.close)
+
+
+async def _open_udp_link(cfg: SwarmConfig, index: int, clock: Clock) -> Transport:
+    """The UDP swarm link; a failure names what could not be opened."""
+    c = cfg.comms
+    try:
+        return await open_transport(cfg, index, clock)
+    except OSError as exc:
+        raise PortOpenError(
+            f"cannot open the swarm link (udp {c.udp_mode} {c.udp_group}:{c.udp_port} on "
+            f"{c.udp_interface}): {exc}"
+        ) from exc
 
 
 async def _open_flight(
@@ -227,10 +244,15 @@ async def _open_flight(
         uwb_radio = UwbTransport(driver)
         p.radio = uwb_radio
     else:
-        p.radio = await open_transport(cfg, index, clock)
+        p.radio = await _open_udp_link(cfg, index, clock)
         opened.closers.append(p.radio.close)
     if daemon_needs_command_channel(cfg):
-        p.command = await open_command_transport(cfg, clock)
+        try:
+            p.command = await open_command_transport(cfg, clock)
+        except OSError as exc:
+            raise PortOpenError(
+                f"cannot open the command channel (udp port {cfg.comms.command_port}): {exc}"
+            ) from exc
         opened.closers.append(p.command.close)
     p.servo = servo = LazyServo(cfg, index, clock)
     opened.closers.append(servo.close)

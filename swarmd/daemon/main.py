@@ -10,7 +10,7 @@ import structlog
 from swarmd.config import SwarmConfig
 from swarmd.daemon.app import Daemon
 from swarmd.daemon.build import build_drone, prepare_kernels
-from swarmd.daemon.drivers import open_ports
+from swarmd.daemon.drivers import PortOpenError, open_ports
 from swarmd.daemon.flight_task import InternalEvent
 from swarmd.flight.phases import Event
 from swarmd.runtime.clock import Clock, MonotonicClock
@@ -28,7 +28,11 @@ async def run_daemon(cfg: SwarmConfig, index: int, key: bytes, clock: Clock | No
     clock = clock or MonotonicClock()
     cv2.setNumThreads(cfg.vision.opencv_threads)
     await asyncio.to_thread(prepare_kernels, cfg.n_drones)
-    opened = await open_ports(cfg, index, clock)
+    try:
+        opened = await open_ports(cfg, index, clock)
+    except PortOpenError as exc:
+        log.error("daemon.open_failed", error=str(exc))
+        return 1  # systemd restarts us: an interface that is not up yet at boot comes up
     runtime = build_drone(cfg, index, opened.ports, clock, key=key)
 
     def on_fault(fault: Fault) -> None:

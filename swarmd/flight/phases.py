@@ -4,6 +4,7 @@
 
     idle --start_init--> initializing --init_done--> ready --takeoff--> taking_off
     taking_off --airborne--> hold <--formation_stop / formation_done-- formation
+                             (formation_stop in hold: accepted, "already holding")
     hold --formation_start--> formation
     formation --neighbour_fault--> hold   (a neighbour in failsafe, landing or silent)
     {taking_off, hold, formation, failsafe} --autopilot_took_over--> landing
@@ -95,7 +96,7 @@ class Verdict:
 _COMMAND_RULES: dict[Command, tuple[frozenset[Phase], Phase]] = {
     Command.TAKEOFF: (frozenset({Phase.READY, Phase.LANDED}), Phase.TAKING_OFF),
     Command.FORMATION_START: (frozenset({Phase.HOLD}), Phase.FORMATION),
-    Command.FORMATION_STOP: (frozenset({Phase.FORMATION}), Phase.HOLD),
+    Command.FORMATION_STOP: (frozenset({Phase.FORMATION, Phase.HOLD}), Phase.HOLD),
     Command.LAND: (
         frozenset({Phase.TAKING_OFF, Phase.HOLD, Phase.FORMATION, Phase.FAILSAFE}),
         Phase.LANDING,
@@ -159,8 +160,8 @@ class PhaseMachine:
         refused = self.refusal(cmd)
         if refused is not None:
             return refused
-        if cmd == Command.HOLD and self.phase == Phase.HOLD:
-            return Verdict(True, "already holding", self.phase)
+        if cmd in (Command.HOLD, Command.FORMATION_STOP) and self.phase == Phase.HOLD:
+            return Verdict(True, "already holding", self.phase)  # what was asked for is true
         self._go(t, _COMMAND_RULES[cmd][1], f"operator {cmd.value}")
         return Verdict(True, "ok", self.phase)
 

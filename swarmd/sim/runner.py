@@ -151,8 +151,12 @@ class SimReport:
     camera_model_cpu_s: float = 0.0  # the simulated cameras: projection or rendering
 
     def as_json(self) -> dict[str, Any]:
+        """Strict JSON: a metric without samples (NaN) is ``null``."""
         return {
-            **self.metrics,
+            **{
+                k: None if isinstance(v, float) and not math.isfinite(v) else v
+                for k, v in self.metrics.items()
+            },
             "sim_seconds": round(self.sim_seconds, 3),
             "wall_seconds": round(self.wall_seconds, 3),
             "completed": self.completed,
