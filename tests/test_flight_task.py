@@ -560,3 +560,29 @@ async def test_a_stop_with_px4_unreachable_does_not_wait_for_a_landing_it_cannot
     await rig.clock.advance(0.1)
     assert drain.done() and drain.exception() is None
     assert rig.phase().airborne  # it never saw a touch-down: the forced stop's land() follows
+
+
+async def test_a_take_off_that_never_reaches_its_height_fails_safe(rig: Rig) -> None:
+    await rig.clock.advance(0.2)
+    rig.events.put_nowait(InternalEvent(Event.INIT_DONE, "test"))
+    await rig.clock.advance(0.1)
+    step = rig.vehicle.step
+
+    def weak_motors(dt: float) -> None:  # climbs to 0.4 m of the 1 m and no further
+        step(dt)
+        s = rig.vehicle.state
+        if s.pos_ned[2] < -0.4:
+            s.pos_ned[2], s.vel_ned[2] = -0.4, 0.0
+
+    rig.vehicle.step = weak_motors  # type: ignore[method-assign]
+    ack = await rig.command("takeoff", 1)
+    assert ack.accepted
+    t0 = rig.clock.now()
+    timeout = rig.flight.cfg.flight.takeoff_timeout_s
+    await rig.clock.advance(timeout - 0.5)
+    assert rig.phase() == Phase.TAKING_OFF
+    await rig.clock.advance(1.0)
+    assert rig.phase() == Phase.FAILSAFE
+    failsafe = rig.flight.machine.history[-1]
+    assert failsafe.t - t0 == pytest.approx(timeout, abs=0.1)
+    assert "take-off not at its height" in failsafe.reason

@@ -208,3 +208,34 @@ async def test_a_failing_source_holds_the_goal_and_is_counted() -> None:
     finally:
         runner.cancel()
         await asyncio.gather(runner, return_exceptions=True)
+
+
+class _LossyLink(SimulatedLink):
+    """Every other reply is lost on the wire: the bus retries after its timeout."""
+
+    def __init__(self, servo: SimulatedServo, clock: Clock) -> None:
+        super().__init__(servo, clock)
+        self.sends = 0
+        self.answered_at: list[float] = []  # when the servo sampled for an answer that arrived
+
+    async def send(self, data: bytes) -> None:
+        self.sends += 1
+        if self.sends % 2:
+            return  # lost
+        self.answered_at.append(self._clock.now())
+        await super().send(data)
+
+
+async def test_a_reading_after_a_retry_is_stamped_when_the_servo_sampled_it() -> None:
+    """Stamped around the whole call it would be half a timeout early: 6 deg at 240 deg/s."""
+    clock = VirtualClock()
+    sim = SimulatedServo(servo_model("x", 2), servo_id=1)
+    link = _LossyLink(sim, clock)
+    task, readings, _ = _task(sim, clock, link, [30.0])
+    runner = asyncio.create_task(task.run())
+    await clock.run_until(1.0)
+    runner.cancel()
+    await asyncio.gather(runner, return_exceptions=True)
+    reading = readings.value()
+    assert reading is not None
+    assert min(abs(reading.t - t) for t in link.answered_at) < 1e-9

@@ -397,6 +397,13 @@ class FlightTask:
             and self.state.estimate.fresh(now, self.safety.estimate_timeout_s) is None
         ):
             self._fault(now, f"estimate stale ({self.state.estimate.age(now):.2f} s)")
+        elif (
+            self.phase == Phase.TAKING_OFF
+            and now - self.machine.since > self.cfg.flight.takeoff_timeout_s
+        ):  # a drone that cannot climb (a weak battery, a snagged frame) must not wait forever
+            self._fault(
+                now, f"take-off not at its height after {self.cfg.flight.takeoff_timeout_s:g} s"
+            )
 
     async def _act(self, now: float, vio: VioSample | None) -> None:
         status = self.autopilot.status()

@@ -23,6 +23,9 @@ class FlightConfig(Section):
         0.05, gt=0, description="1-sigma VIO velocity noise sent to EKF2 at full confidence, m/s"
     )
     takeoff_altitude_m: float = Field(1.0, gt=0, description="take-off height above home, m")
+    takeoff_timeout_s: float = Field(
+        20.0, gt=0, description="a take-off not at its height by then is a failsafe, s"
+    )
     connect_timeout_s: float = Field(10.0, gt=0, description="wait for the autopilot, s")
     command_timeout_s: float = Field(3.0, gt=0, description="deadline of every MAVLink command, s")
     heartbeat_timeout_s: float = Field(

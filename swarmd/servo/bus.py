@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -89,6 +90,9 @@ class DynamixelBus:
         self.timeout_s = timeout_s
         self.retries = retries
         self.health = BusHealth()
+        #: (sent, answered) clock times of the last successful transaction's own attempt: a
+        #: reading is stamped from these, not from around the retries before it
+        self.last_exchange_s: tuple[float, float] = (math.nan, math.nan)
         self._framer: Framer = codec.framer()
         self._lock = asyncio.Lock()
         self._poll: Callable[[], bytes] | None = getattr(link, "receive_nowait", None)
@@ -111,6 +115,7 @@ class DynamixelBus:
                     h.stale_bytes += stale
                     log.info("servo_stale_input_dropped", servo=packet.id, n_bytes=stale)
                 try:
+                    t_sent = self.clock.now()
                     await self.link.send(wire)
                     status = self._received(packet.id)
                     if status is None:
@@ -145,6 +150,7 @@ class DynamixelBus:
                     continue
                 h.ok += 1
                 h.last_ok_t = self.clock.now()
+                self.last_exchange_s = (t_sent, h.last_ok_t)
                 if attempt:
                     log.debug("servo_retry_ok", servo=packet.id, attempt=attempt)
                 return status

@@ -52,6 +52,8 @@ class ServoState:
     moving: bool
     hardware_error: int  # 0 = healthy; bits as in :func:`describe_hardware_error`
     hardware_error_text: str = ""
+    #: clock time the servo sampled it (the middle of the exchange that read it), if known
+    sampled_t: float | None = None
 
 
 class DynamixelServo:
@@ -119,11 +121,14 @@ class DynamixelServo:
     async def read_state(self) -> ServoState:
         """Present position and moving flag in one READ, plus the hardware status if alerted."""
         status = await self.bus.read(self.id, self._state_start, self._state_len)
+        t_sent, t_answered = self.bus.last_exchange_s  # before any hardware-status read below
         pos = self._slice(status, self.model.present_position)
         moving = self._slice(status, self.model.moving)
         hw = await self._alert_bits(status) if self.bus.codec.is_hardware_alert(status.error) else 0
         text = describe_hardware_error(hw, self.model.protocol) if hw else ""
-        return ServoState(self.tick_to_angle(pos), bool(moving), hw, text)
+        return ServoState(
+            self.tick_to_angle(pos), bool(moving), hw, text, 0.5 * (t_sent + t_answered)
+        )
 
     async def reboot(self) -> None:
         await self.bus.reboot(self.id)

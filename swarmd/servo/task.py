@@ -184,7 +184,7 @@ class ServoTask:
         t1 = self.clock.now()
         self._last_ok_t = t1
         reading = ServoReading(
-            t=0.5 * (t0 + t1),
+            t=0.5 * (t0 + t1) if state.sampled_t is None else state.sampled_t,
             source=self.name,
             angle_rad=state.angle_rad,
             moving=state.moving,
