@@ -19,6 +19,7 @@ from swarmd.flight.errors import CommandDeniedError, LinkLostError
 from swarmd.flight.link import LandedState, Px4Link
 from swarmd.runtime.clock import MonotonicClock, wait_for
 from swarmd.runtime.datums import Setpoint
+from swarmd.sitl.px4 import port_in_use
 from tests.sitl_fixtures import rig
 
 CLOCK = MonotonicClock()
@@ -93,15 +94,6 @@ async def test_autopilot_port_flies_a_short_offboard_hop() -> None:
             await ap.close()
 
 
-def _udp_port_bindable(port: int) -> bool:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        try:
-            s.bind(("127.0.0.1", port))
-        except OSError:
-            return False
-        return True
-
-
 async def test_connect_retries_never_stack_connections_on_one_port() -> None:
     """PX4 not booted yet: the flight task's deadline cuts connect() (a cancellation), or the
     wait for an autopilot times out (a failure). Each retry starts with the port free, so MAVSDK
@@ -117,7 +109,7 @@ async def test_connect_retries_never_stack_connections_on_one_port() -> None:
             # would bind the port a second time here if the cut attempt's connection were kept
             with pytest.raises(LinkLostError, match="no autopilot"):
                 await link.connect()  # removed the cut one first, and its own on failing
-            assert _udp_port_bindable(port), "a failed connect left its connection behind"
+            assert not port_in_use(port), "a failed connect left its connection behind"
     finally:
         await link.close()
 
