@@ -586,3 +586,18 @@ async def test_a_take_off_that_never_reaches_its_height_fails_safe(rig: Rig) -> 
     failsafe = rig.flight.machine.history[-1]
     assert failsafe.t - t0 == pytest.approx(timeout, abs=0.1)
     assert "take-off not at its height" in failsafe.reason
+
+
+async def test_a_setpoint_past_the_safety_limits_is_clamped_before_px4(rig: Rig) -> None:
+    await _airborne(rig)
+    wild = Setpoint(
+        rig.clock.now(), "buggy", np.array([30.0, 0.0, 0.0]), np.array([0, 40.0, 0]), 0.0
+    )
+    rig.sent.clear()
+    await rig.flight._send(wild)
+    (_, _, sent, _) = rig.sent[-1]
+    safety = rig.flight.safety
+    assert np.linalg.norm(sent.vel_ned) == pytest.approx(safety.max_speed_mps)
+    assert np.linalg.norm(sent.acc_ned) == pytest.approx(safety.max_accel_mps2)
+    assert sent.vel_ned[0] > 0 and sent.acc_ned[1] > 0  # directions kept
+    assert rig.flight.setpoints_clamped == 1

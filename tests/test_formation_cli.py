@@ -131,3 +131,23 @@ def test_refusals_say_why_in_words(circle4_path: Path) -> None:
     assert f"  {names[1]}: no fresh relative-position estimate yet" in text
     assert f"  {names[2]}:" not in text.split("refused because:")[1]
     assert "NO ANSWER" in text
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["status", "--timeout", "inf"], "argument --timeout: must be a finite number"),
+        (["land", "--timeout", "-1"], "argument --timeout: must be a finite number"),
+        (["bench", "gap", "--sizes", "abc"], "argument --sizes: not comma-separated integers"),
+        (["bench", "gap", "--sizes", "4,1"], "argument --sizes: a swarm has at least 2 drones"),
+    ],
+)
+def test_arguments_that_cannot_work_are_usage_errors(
+    argv: list[str], message: str, circle4_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    if argv[0] != "bench":
+        argv = [*argv, "--config", str(circle4_path)]
+    with pytest.raises(SystemExit) as exit_info:
+        main(argv)
+    assert exit_info.value.code == 2
+    assert message in capsys.readouterr().err

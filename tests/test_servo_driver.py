@@ -389,3 +389,13 @@ async def test_an_adapter_unplugged_while_idle_reconnects_with_typed_errors(
     finally:
         await lazy.close()
         port.close()
+
+
+async def test_an_absent_servo_port_is_named_in_every_retry(tmp_path: Path) -> None:
+    cfg = load_config(REPO / "configs" / "circle4.toml")
+    dev = tmp_path / "ttyNoServo"
+    cfg = cfg.model_copy(update={"vision": cfg.vision.model_copy(update={"servo_port": str(dev)})})
+    lazy = LazyServo(cfg, 0, MonotonicClock(), retry_s=10.0)
+    for _ in range(2):  # the open, then a call inside the retry interval
+        with pytest.raises(ServoLinkError, match=f"cannot open servo port {dev}"):
+            await lazy.ping()

@@ -45,8 +45,24 @@ TARGET_MS = {10: 1.0, 16: 50.0, 100: 50.0}
 FloatArray = NDArray[np.float64]
 
 
+def _sizes(text: str) -> tuple[int, ...]:
+    """``--sizes 4,10,16``: swarm sizes of at least 2."""
+    try:
+        sizes = tuple(int(s) for s in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not comma-separated integers: {text!r}") from None
+    if any(n < 2 for n in sizes):
+        raise argparse.ArgumentTypeError(f"a swarm has at least 2 drones, got {text}")
+    return sizes
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--sizes", default=",".join(map(str, SIZES)), help="comma-separated N")
+    parser.add_argument(
+        "--sizes",
+        type=_sizes,
+        default=SIZES,
+        help="comma-separated swarm sizes N >= 2 (default: %(default)s)",
+    )
     parser.add_argument("--repeat", type=int, default=21, help="timed runs per instance")
     parser.add_argument("--instances", type=int, default=3, help="random instances per N")
     parser.add_argument("--brute-max", type=int, default=10, help="largest N enumerated")
@@ -157,7 +173,7 @@ def _reference(costs: FloatArray, mode: str) -> tuple[str, tuple[int, ...]] | No
 def measure(args: argparse.Namespace) -> list[dict[str, Any]]:
     rng = np.random.default_rng(args.seed)
     rows = []
-    for n in (int(s) for s in args.sizes.split(",")):
+    for n in args.sizes:
         for kind in ("circle", "grid", "random"):
             if kind == "circle":
                 instances = [circle_formation(n)]

@@ -49,8 +49,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return 2
+    from swarmd.config.loader import ConfigError  # here: `swarmd --help` needs no schema
+
     try:
         code: int = func(args)
+    except ConfigError as exc:  # e.g. a config made from the arguments that does not validate
+        print(f"swarmd {args.command}: {exc}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:

@@ -36,7 +36,20 @@ _SIMPLE = {
 def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="swarm config TOML (the drones' own)")
     p.add_argument("--drone", type=int, help="address one drone (default: all)")
-    p.add_argument("--timeout", type=float, default=3.0, help="seconds to wait for the acks")
+    p.add_argument(
+        "--timeout", type=_timeout, default=3.0, help="seconds to wait for the acks (> 0)"
+    )
+
+
+def _timeout(text: str) -> float:
+    """``--timeout``: a finite number of seconds > 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(v) and v > 0.0):
+        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text}")
+    return v
 
 
 def register(sub: Any) -> None:

@@ -26,9 +26,7 @@ def register(sub: Any) -> None:
     p.add_argument("--config", required=True, help="swarm config TOML")
     p.add_argument("--drone", type=int, required=True, help="this drone's swarm index")
     p.add_argument("--log-format", choices=["auto", "json", "console"], default="auto")
-    p.add_argument(
-        "--log-level", choices=LOG_LEVELS, default="info", help="debug, info, warning, error"
-    )
+    p.add_argument("--log-level", choices=LOG_LEVELS, default="info", help=", ".join(LOG_LEVELS))
     p.set_defaults(func=_run)
 
 

@@ -89,19 +89,24 @@ class LazyServo:
         self.cfg, self.index, self.clock, self.retry_s = cfg, index, clock, retry_s
         self._servo: DynamixelServo | None = None
         self._next_try = -math.inf
+        self._open_error = "not opened yet"  # why the last open failed (named in every retry)
 
     async def _get(self) -> DynamixelServo:
         if self._servo is None:
             now = self.clock.now()
             if now < self._next_try:
-                raise ServoLinkError("servo port not open (retrying)")
+                raise ServoLinkError(f"servo port not open ({self._open_error}; retrying)")
             self._next_try = now + self.retry_s
             try:
                 self._servo = await open_servo(
                     self.cfg.drone(self.index).servo, self.cfg.vision, self.clock
                 )
+            except ServoLinkError as exc:
+                self._open_error = str(exc)
+                raise
             except OSError as exc:
-                raise ServoLinkError(f"cannot open {self.cfg.vision.servo_port}: {exc}") from exc
+                self._open_error = f"cannot open {self.cfg.vision.servo_port}: {exc}"
+                raise ServoLinkError(self._open_error) from exc
         return self._servo
 
     async def _call(self, fn: Callable[[DynamixelServo], Awaitable[_R]]) -> _R:

@@ -178,6 +178,7 @@ class FlightTask:
         self.formation: FormationOrder | None = None
         self._last_reason = "start"
         self._stopping = False  # the daemon is stopping: land, take no new flight command
+        self.setpoints_clamped = 0  # setpoints past the safety limits, clamped before PX4
 
     # -- helpers -------------------------------------------------------------------------------
     @property
@@ -485,7 +486,9 @@ class FlightTask:
             self.machine.event(Event.LANDED, now, "PX4 reports landed")
 
     async def _send(self, sp: Setpoint) -> None:
-        """Send a setpoint to PX4 (never a non-finite one) and remember its velocity and yaw."""
+        """Send a setpoint to PX4 (never a non-finite one, never one past ``max_speed_mps`` or
+        ``max_accel_mps2``: the last clamp before PX4, whatever produced it) and remember its
+        velocity and yaw."""
         if not (
             np.isfinite(sp.vel_ned).all()
             and np.isfinite(sp.acc_ned).all()
@@ -493,6 +496,24 @@ class FlightTask:
         ):
             log.error("flight.setpoint_not_finite", source=sp.source, phase=self.phase.value)
             sp = Setpoint(sp.t, "flight.hold", np.zeros(3), np.zeros(3), self._yaw_rad)
+        vel = np.asarray(sp.vel_ned, dtype=np.float64)
+        acc = np.asarray(sp.acc_ned, dtype=np.float64)
+        v_max, a_max = self.safety.max_speed_mps, self.safety.max_accel_mps2
+        if float(vel @ vel) > v_max * v_max * (1 + 1e-9) or float(acc @ acc) > a_max * a_max * (
+            1 + 1e-9
+        ):
+            self.setpoints_clamped += 1
+            if (
+                self.setpoints_clamped % 250 == 1
+            ):  # a bug upstream: on record, not 50 lines a second
+                log.error(
+                    "flight.setpoint_clamped", source=sp.source, count=self.setpoints_clamped,
+                    speed_mps=round(float(np.linalg.norm(vel)), 3),
+                    accel_mps2=round(float(np.linalg.norm(acc)), 3),
+                )  # fmt: skip
+            sp = Setpoint(
+                sp.t, sp.source, _clip_norm(vel, v_max), _clip_norm(acc, a_max), sp.yaw_rad
+            )
         self._last_vel = np.array(sp.vel_ned, dtype=np.float64)
         self._yaw_rad = float(sp.yaw_rad)
         await self._safe(self.autopilot.send_setpoint(sp))

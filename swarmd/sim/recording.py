@@ -154,8 +154,6 @@ def read_log(path: Path | str) -> Iterator[tuple[str, float, dict[str, Any]]]:
     except LogFormatError:
         raise
     except OSError as exc:
-        raise LogFormatError(f"cannot read {path}: {exc.strerror}") from None
+        raise LogFormatError(f"cannot read it: {exc.strerror}") from None
     except Exception as exc:  # the mcap reader raises many kinds on corrupt input
-        raise LogFormatError(
-            f"{path}: not a readable MCAP log ({type(exc).__name__}: {exc})"
-        ) from None
+        raise LogFormatError(f"not a readable MCAP log ({type(exc).__name__}: {exc})") from None
