@@ -168,6 +168,18 @@ MISTAKES: list[Any] = [
     ("take-off above the geofence", put("flight.takeoff_altitude_m", 10.0),
      ["flight.takeoff_altitude_m 10.0 m is outside the geofence (down -3.00..0.50 m, 0.2 m "
       "margin): the take-off could never end"]),
+    ("geofence that ends above the ground",
+     put("safety.geofence", {"min_ned": [-4.0, -4.0, -3.0], "max_ned": [4.0, 4.0, -0.5]}),
+     ["safety.geofence: max_ned D -0.5 is above the ground (D 0), where the drones start"]),
+    ("two drones on one start", put("drones.1.start_ned", [-1.5, -1.5, 0.0]),
+     ["drones[0] and drones[1] start 0.00 m apart, below safety.min_separation_m 0.50 m"]),
+    ("start outside the geofence", put("drones.2.start_ned", [9.0, 0.0, 0.0]),
+     ["drones[2].start_ned N 9.00 E 0.00 m is outside the geofence"]),
+    ("camera range below the slot spacing", put("vision.max_range_m", 0.5),
+     ["vision.max_range_m 0.5 is below the closest formation slots' spacing 1.41 m: no camera "
+      "would see a neighbour"]),
+    ("UWB module on the servo's port", put("uwb.port", "/dev/ttyUSB1"),
+     ["uwb.port and vision.servo_port are both /dev/ttyUSB1"]),
     ("start position with two numbers", put("drones.0.start_ned", [-1.5, -1.5]),
      ["drones[0].start_ned: expected 3 numbers [north, east, down], got 2"]),
     ("start position with one number", put("drones.1.start_ned", [0.5]),

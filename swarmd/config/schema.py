@@ -202,6 +202,9 @@ def _device_errors(cfg: SwarmConfig) -> list[str]:
         with contextlib.suppress(ValueError):
             if c.udp_mode == "multicast" and not ipaddress.ip_address(c.udp_group).is_multicast:
                 errors.append(f"comms.udp_group {c.udp_group} is not a multicast address")
+    if cfg.comms.transport == "uwb" and cfg.uwb.port == cfg.vision.servo_port:
+        errors.append(f"uwb.port and vision.servo_port are both {cfg.uwb.port}")
+    errors += _start_errors(cfg)
     z = -cfg.flight.takeoff_altitude_m
     g = cfg.safety.geofence
     if not g.min_ned[2] + cfg.safety.geofence_margin_m <= z <= g.max_ned[2]:
@@ -209,6 +212,41 @@ def _device_errors(cfg: SwarmConfig) -> list[str]:
             f"flight.takeoff_altitude_m {cfg.flight.takeoff_altitude_m} m is outside the geofence "
             f"(down {g.min_ned[2]:.2f}..{g.max_ned[2]:.2f} m, {cfg.safety.geofence_margin_m} m "
             "margin): the take-off could never end"
+        )
+    return errors
+
+
+def _start_errors(cfg: SwarmConfig) -> list[str]:
+    """The drones start on the ground inside the geofence, apart, and in camera range of their
+    formation neighbours."""
+    errors: list[str] = []
+    if [d.index for d in cfg.drones] != list(range(cfg.n_drones)):
+        return errors  # reported already; the starts are indexed by drone index
+    g = cfg.safety.geofence
+    if g.max_ned[2] < 0.0:
+        errors.append(
+            f"safety.geofence: max_ned D {g.max_ned[2]} is above the ground (D 0), where the "
+            "drones start"
+        )
+    starts = nominal_starts_ned(cfg)
+    for i, p in enumerate(starts):
+        if any(not g.min_ned[k] <= p[k] <= g.max_ned[k] for k in range(2)):
+            errors.append(
+                f"drones[{i}].start_ned N {p[0]:.2f} E {p[1]:.2f} m is outside the geofence"
+            )
+    sep = cfg.safety.min_separation_m
+    for i in range(len(starts)):
+        for j in range(i + 1, len(starts)):
+            d = float(np.linalg.norm(starts[i, :2] - starts[j, :2]))
+            if d < sep:
+                errors.append(
+                    f"drones[{i}] and drones[{j}] start {d:.2f} m apart, below "
+                    f"safety.min_separation_m {sep:.2f} m"
+                )
+    if cfg.formation.shape != "offsets" and cfg.vision.max_range_m < _min_slot_spacing(cfg):
+        errors.append(
+            f"vision.max_range_m {cfg.vision.max_range_m} is below the closest formation slots' "
+            f"spacing {_min_slot_spacing(cfg):.2f} m: no camera would see a neighbour"
         )
     return errors
 
