@@ -599,6 +599,8 @@ class SitlSwarm:
                 data, addr = sock.recvfrom(65536)
             except (TimeoutError, ConnectionRefusedError):
                 continue
+            if addr[1] not in ports:  # a late answer to an earlier query of other vehicles
+                continue
             with contextlib.suppress(ValueError):
                 state = json.loads(data)
                 if isinstance(state, dict):
