@@ -11,20 +11,9 @@ from typing import Any
 import numpy as np
 
 from swarmd.cli.config_cmd import load_or_report
-from swarmd.cli.operator import add_common, run_command
+from swarmd.cli.operator import add_common, positive_number, run_command
 from swarmd.comms.messages import CommandKind
 from swarmd.control.formation import FormationError, FormationReference, reference_from_config
-
-
-def _positive(text: str) -> float:
-    """``--speed``: a finite number > 0 (0 or less is a mistake, not "the config's speed")."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v > 0.0):
-        raise argparse.ArgumentTypeError(f"must be a speed > 0 m/s, got {text}")
-    return v
 
 
 def register(sub: Any) -> None:
@@ -71,7 +60,9 @@ def register(sub: Any) -> None:
         add_common(op)
         if action == "start":
             op.add_argument(
-                "--speed", type=_positive, help="formation speed, m/s (default: the config's)"
+                "--speed",
+                type=positive_number("speed in m/s"),  # 0 is a mistake, not "the config's speed"
+                help="formation speed, m/s (default: the config's)",
             )
         op.set_defaults(func=_operate, action_name=action)
 

@@ -14,6 +14,7 @@ import contextlib
 import math
 import secrets
 import sys
+from collections.abc import Callable
 from typing import Any
 
 from swarmd.cli.config_cmd import load_or_report
@@ -37,19 +38,26 @@ def add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="swarm config TOML (the drones' own)")
     p.add_argument("--drone", type=int, help="address one drone (default: all)")
     p.add_argument(
-        "--timeout", type=_timeout, default=3.0, help="seconds to wait for the acks (> 0)"
+        "--timeout",
+        type=positive_number("number of seconds"),
+        default=3.0,
+        help="seconds to wait for the acks (> 0)",
     )
 
 
-def _timeout(text: str) -> float:
-    """``--timeout``: a finite number of seconds > 0."""
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(v) and v > 0.0):
-        raise argparse.ArgumentTypeError(f"must be a finite number of seconds > 0, got {text}")
-    return v
+def positive_number(unit: str) -> Callable[[str], float]:
+    """An argparse ``type``: a finite number > 0; ``unit`` names it in the error."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        if not (math.isfinite(v) and v > 0.0):
+            raise argparse.ArgumentTypeError(f"must be a finite {unit} > 0, got {text}")
+        return v
+
+    return parse
 
 
 def register(sub: Any) -> None:
