@@ -189,11 +189,11 @@ def test_isolated_spikes_never_move_a_constant_range(
             assert out.outlier
 
 
-@pytest.mark.parametrize("window", [3, 5, 9, 15, 31])
-@pytest.mark.parametrize("polyorder", [0, 1, 2, 3])
+@pytest.mark.parametrize(
+    ("window", "polyorder"),
+    [(w, p) for w in (3, 5, 9, 15, 31) for p in (0, 1, 2, 3) if p < w],
+)
 def test_end_point_coefficients_are_scipys(window: int, polyorder: int) -> None:
-    if polyorder >= window:
-        pytest.skip("polyorder must be below the window")
     ours = _endpoint_coeffs(window, polyorder)
     theirs = scipy.signal.savgol_coeffs(window, polyorder, pos=window - 1, use="dot")
     np.testing.assert_allclose(ours, theirs, rtol=0, atol=1e-10)  # two lstsq roundings
