@@ -161,19 +161,12 @@ _HINTS = {
     Reason.BUSY: "another command is being executed",
     Reason.INTERNAL: "an internal error (its log has the traceback)",
 }
-_KIND_COMMAND = {
-    CommandKind.TAKEOFF: Command.TAKEOFF,
-    CommandKind.FORMATION_START: Command.FORMATION_START,
-    CommandKind.FORMATION_STOP: Command.FORMATION_STOP,
-    CommandKind.LAND: Command.LAND,
-    CommandKind.HOLD: Command.HOLD,
-}
 
 
 def refusal_hint(kind: CommandKind, ack: Ack) -> str:
     """Why ``ack`` refused ``kind``, in words: for a wrong phase, the phase machine's own reason
     (the one the drone logged); else what the reason code means."""
-    cmd = _KIND_COMMAND.get(kind)
+    cmd = Command.__members__.get(kind.name)  # the wire's kinds are named as the commands
     if ack.reason == Reason.BAD_PHASE and cmd is not None:
         with contextlib.suppress(ValueError):
             verdict = PhaseMachine(phase=Phase(ack.phase)).refusal(cmd)

@@ -243,10 +243,11 @@ def _start_errors(cfg: SwarmConfig) -> list[str]:
                     f"drones[{i}] and drones[{j}] start {d:.2f} m apart, below "
                     f"safety.min_separation_m {sep:.2f} m"
                 )
-    if cfg.formation.shape != "offsets" and cfg.vision.max_range_m < _min_slot_spacing(cfg):
+    spacing = _min_slot_spacing(cfg) if cfg.formation.shape != "offsets" else 0.0
+    if cfg.vision.max_range_m < spacing:
         errors.append(
             f"vision.max_range_m {cfg.vision.max_range_m} is below the closest formation slots' "
-            f"spacing {_min_slot_spacing(cfg):.2f} m: no camera would see a neighbour"
+            f"spacing {spacing:.2f} m: no camera would see a neighbour"
         )
     return errors
 

@@ -58,19 +58,6 @@ _REJECTED = RangeFilterOutput(None, True)
 
 
 @lru_cache(maxsize=64)
-def _endpoint_coeffs(window: int, polyorder: int) -> NDArray[np.float64]:
-    """Savitzky-Golay coefficients for the newest sample of a regular window (causal end point):
-    the value at ``u = 0`` of the least-squares polynomial through ``u = -1 .. 0`` (W samples), the
-    first row of ``pinv(V)`` -- ``scipy.signal.savgol_coeffs(W, p, pos=W-1, use="dot")``, without
-    importing ``scipy.signal`` (most of a second of the daemon's start-up)."""
-    u = (np.arange(window, dtype=np.float64) - (window - 1)) / max(1, window - 1)  # conditioning
-    vander = np.vander(u, polyorder + 1, increasing=True)
-    coeffs: NDArray[np.float64] = np.linalg.pinv(vander)[0].copy()
-    coeffs.setflags(write=False)
-    return coeffs
-
-
-@lru_cache(maxsize=64)
 def _grid_fit_matrix(n: int, polyorder: int) -> NDArray[np.float64]:
     """``pinv(V)`` for ``n`` samples at positions 0..n-1: polynomial coefficients = ``P @ d``."""
     order = min(polyorder, n - 1)
@@ -78,6 +65,18 @@ def _grid_fit_matrix(n: int, polyorder: int) -> NDArray[np.float64]:
     mat = np.linalg.pinv(vander).astype(np.float64)
     mat.setflags(write=False)
     return mat
+
+
+@lru_cache(maxsize=64)
+def _endpoint_coeffs(window: int, polyorder: int) -> NDArray[np.float64]:
+    """Savitzky-Golay coefficients for the newest sample of a regular window (causal end point):
+    the grid fit's polynomial evaluated at position ``W - 1`` -- what
+    ``scipy.signal.savgol_coeffs(W, p, pos=W-1, use="dot")`` gives, without importing
+    ``scipy.signal`` (most of a second of the daemon's start-up)."""
+    fit = _grid_fit_matrix(window, polyorder)
+    coeffs: NDArray[np.float64] = float(window - 1) ** np.arange(fit.shape[0]) @ fit
+    coeffs.setflags(write=False)
+    return coeffs
 
 
 def polyfit_value_at(
